@@ -1,0 +1,40 @@
+# meshswarm: `make test` and `make demo` set everything up on a fresh machine.
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+DEMO_DIR ?= runs/demo
+
+.PHONY: install test lint typecheck pytest demo bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+typecheck: $(STAMP)
+	$(VENV)/bin/mypy
+
+pytest: $(STAMP)
+	$(VENV)/bin/pytest
+
+test: lint typecheck pytest
+
+demo: $(STAMP)
+	$(VENV)/bin/swarm-gcs sim configs/scenarios/s1_n5.toml --seed 0 --out $(DEMO_DIR)
+	$(VENV)/bin/swarm-gcs figures $(DEMO_DIR)
+	@echo "demo: summary $(DEMO_DIR)/summary.json, recording $(DEMO_DIR)/s1_n5_seed0.rrd, figures $(DEMO_DIR)/figures/"
+	@echo "replay: $(VENV)/bin/rerun $(DEMO_DIR)/s1_n5_seed0.rrd"
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_mpc.py
+	$(PY) benchmarks/bench_scenarios.py
+
+clean:
+	rm -rf $(VENV) runs .mypy_cache .pytest_cache .ruff_cache

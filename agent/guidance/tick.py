@@ -1,0 +1,86 @@
+"""One guidance tick of one agent (Figure 1): SAA -> SGA -> TTCAA -> OPP.
+
+The agent process, the in-process simulator and the tests all call `agent_tick`; nothing here
+touches sockets or clocks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.guidance.geometry import heading_vector
+from agent.guidance.mpc import MpcSolution, TrackingMpc, output_postprocessing
+from agent.guidance.saa import Topology, swarm_topology
+from agent.guidance.sga import GuidanceDemand, guidance_demand, reference_trajectory
+from agent.guidance.threats import Threat, threat_set
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class Mission:
+    """What every agent is told: where to go and what to keep out of."""
+
+    target: FloatArray
+    """(2,) target point P^f in the mission frame."""
+    obstacles: FloatArray
+    """(K, 3) circular obstacles, rows (x, y, radius)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "target", np.asarray(self.target, dtype=np.float64).reshape(2))
+        object.__setattr__(
+            self, "obstacles", np.asarray(self.obstacles, dtype=np.float64).reshape(-1, 3)
+        )
+
+
+@dataclass(frozen=True)
+class TickResult:
+    u_speed: float
+    """u_V for the flight control system, m/s^2."""
+    u_heading: float
+    """u_psi for the flight control system, rad/s."""
+    demand: GuidanceDemand
+    solution: MpcSolution
+    visible_neighbours: IntArray
+    """Rows (of the known positions) of the visible neighbours used by the SGA."""
+    threats: list[Threat]
+
+
+def agent_tick(
+    own_row: int,
+    positions: FloatArray,
+    speeds: FloatArray,
+    headings: FloatArray,
+    mission: Mission,
+    mpc: TrackingMpc,
+    topology: Topology | None = None,
+) -> TickResult:
+    """Guidance of the vehicle at row `own_row` of what it knows.
+
+    positions (N, 2), speeds (N,), headings (N,): every known aircraft including itself (its
+    own measured state at own_row), as the ADS-B surrogate shares them. `topology` may be
+    passed when it was built from exactly these positions (the simulator shares one while all
+    knowledge is identical); otherwise it is computed.
+    """
+    params = mpc.params
+    if topology is None:
+        topology = swarm_topology(positions, mission.obstacles)
+    own_position = positions[own_row]
+    speed, heading = float(speeds[own_row]), float(headings[own_row])
+    velocities = speeds[:, None] * heading_vector(headings)
+
+    neighbours = topology.visible_neighbours(own_row)
+    demand = guidance_demand(own_position, heading, positions[neighbours], mission.target, params)
+    reference = reference_trajectory(own_position, demand, params)
+
+    others = np.arange(positions.shape[0]) != own_row
+    threats = threat_set(
+        own_position, positions[others], velocities[others], mission.obstacles, params
+    )
+    solution = mpc.solve(own_position, speed, heading, reference, demand.heading, threats)
+    u_speed, u_heading = output_postprocessing(speed, heading, solution.accel)
+    return TickResult(u_speed, u_heading, demand, solution, neighbours, threats)

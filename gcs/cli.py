@@ -1,0 +1,228 @@
+"""`swarm-gcs`: the ground station's command line.
+
+    swarm-gcs sim SCENARIO.toml [--seed S] [--runs K] [--out DIR] [--jobs J] [--solver NAME]
+    swarm-gcs figures DIR
+    swarm-gcs packing [--sizes 5 10 20 30 50] [--seeds K] [--out DIR]
+
+Exit codes: 0 job finished; 2 bad input (unreadable or invalid scenario, bad flags).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import statistics
+import sys
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from agent.guidance.params import ConfigError, SolverName
+from gcs.scenario import Scenario, load_defaults, load_scenario
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+
+
+def run_name(scenario: Scenario, seed: int) -> str:
+    return f"{scenario.name}_seed{seed}"
+
+
+def _fly_one(job: tuple[Scenario, int, Path | None]) -> dict[str, Any]:
+    """One recorded run (top-level so worker processes can run it)."""
+    from gcs.recorder import RunRecorder
+    from gcs.sim import simulate
+
+    scenario, seed, out_dir = job
+    if out_dir is None:
+        return simulate(scenario, seed).summary
+    path = out_dir / f"{run_name(scenario, seed)}.rrd"
+    with RunRecorder(path, name=run_name(scenario, seed)) as recorder:
+        summary = simulate(scenario, seed, recorder).summary
+    summary["recording"] = path.name
+    return summary
+
+
+def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Counts summed, worst cases and medians over a list of run summaries."""
+
+    def values(key: str) -> list[float]:
+        return [
+            float(r[key]) for r in runs if r.get(key) is not None and math.isfinite(float(r[key]))
+        ]
+
+    def median(key: str) -> float | None:
+        data = values(key)
+        return statistics.median(data) if data else None
+
+    def extreme(key: str, pick: Any) -> float | None:
+        data = values(key)
+        return pick(data) if data else None
+
+    solve = [r["mpc_solve_ms"] for r in runs]
+    d_mean = values("d_mean_final_m")
+    return {
+        "runs": len(runs),
+        "arrived": sum(bool(r["arrived"]) for r in runs),
+        "all_arrived": all(bool(r["arrived"]) for r in runs),
+        "collisions_uav": sum(int(r["collisions_uav"]) for r in runs),
+        "collisions_obstacle": sum(int(r["collisions_obstacle"]) for r in runs),
+        "min_separation_m": extreme("min_separation_m", min),
+        "min_obstacle_clearance_m": extreme("min_obstacle_clearance_m", min),
+        "time_to_target_s": {
+            "median": median("time_to_target_s"),
+            "max": extreme("time_to_target_s", max),
+        },
+        "d_mean_final_m": {
+            "median": statistics.median(d_mean) if d_mean else None,
+            "min": min(d_mean) if d_mean else None,
+            "max": max(d_mean) if d_mean else None,
+        },
+        "max_subswarms": max((int(r["max_subswarms"]) for r in runs), default=0),
+        "qp_slack_ticks": sum(int(r["qp_slack_ticks"]) for r in runs),
+        "fallback_ticks": sum(int(r["fallback_ticks"]) for r in runs),
+        "mpc_solve_ms": {
+            "p50": statistics.median(s["p50"] for s in solve) if solve else None,
+            "p99": max((s["p99"] for s in solve), default=None),
+            "max": max((s["max"] for s in solve), default=None),
+        },
+        "real_time_factor": median("real_time_factor"),
+        **{key: median(key) for key in ("safety", "order", "union", "connectivity")},
+    }
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    scenario = load_scenario(Path(args.scenario))
+    if args.solver:
+        solver: SolverName = args.solver
+        scenario = dataclasses.replace(
+            scenario, params=dataclasses.replace(scenario.params, solver=solver)
+        )
+    if args.runs < 1:
+        raise ConfigError("--runs must be at least 1")
+    out_dir: Path = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    seeds = [args.seed + k for k in range(args.runs)]
+    jobs = [(scenario, seed, None if args.no_record else out_dir) for seed in seeds]
+    runs: list[dict[str, Any]] = []
+    progress = tqdm(total=len(jobs), desc=scenario.name, unit="run", disable=len(jobs) < 2)
+    if args.jobs > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(max_workers=min(args.jobs, len(jobs))) as pool:
+            for summary in pool.map(_fly_one, jobs):
+                runs.append(summary)
+                progress.update()
+    else:
+        for job in jobs:
+            runs.append(_fly_one(job))
+            progress.update()
+    progress.close()
+    for summary in runs:
+        summary["real_time_factor"] = summary["sim_time_s"] / max(summary["wall_time_s"], 1e-9)
+    result: dict[str, Any] = {"runs": runs, "aggregate": aggregate(runs)}
+    summary_path = out_dir / "summary.json"
+    summary_path.write_text(json.dumps(result, indent=2) + "\n")
+    agg = result["aggregate"]
+    print(
+        f"{scenario.name}: {agg['arrived']}/{agg['runs']} arrived, "
+        f"collisions uav={agg['collisions_uav']} obstacle={agg['collisions_obstacle']}, "
+        f"d_mean_final median={_fmt(agg['d_mean_final_m']['median'])} m, "
+        f"MPC solve p99={_fmt(agg['mpc_solve_ms']['p99'])} ms"
+    )
+    print(f"summary: {summary_path}")
+    if not args.no_record:
+        first = out_dir / f"{run_name(scenario, seeds[0])}.rrd"
+        print(f"recordings: {out_dir}/*.rrd  (replay one with: rerun {first})")
+    return EXIT_OK
+
+
+def _fmt(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.2f}"
+
+
+def cmd_figures(args: argparse.Namespace) -> int:
+    from gcs.figures import write_figures
+
+    run_dir = Path(args.dir)
+    if not run_dir.is_dir():
+        raise ConfigError(f"{run_dir} is not a directory")
+    written = write_figures(run_dir)
+    if not written:
+        raise ConfigError(f"no run recordings or packing results found in {run_dir}")
+    for path in written:
+        print(path)
+    return EXIT_OK
+
+
+def cmd_packing(args: argparse.Namespace) -> int:
+    from gcs.packing import packing_experiment
+
+    if args.scenario:
+        base = load_scenario(Path(args.scenario))
+        params, vehicle = base.params, base.vehicle
+    else:
+        params, vehicle = load_defaults()
+    sizes = sorted(set(args.sizes))
+    if not sizes or min(sizes) < 3:
+        raise ConfigError("--sizes must list swarm sizes of at least 3")
+    result = packing_experiment(sizes, list(range(args.seeds)), params, vehicle)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "packing.json"
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    for row in result["results"]:
+        print(f"N={row['n']:3d}  density min={row['density_min']:.3f} max={row['density_max']:.3f}")
+    print(f"packing results: {path}")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="swarm-gcs", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("sim", help="fly a scenario in the in-process simulator")
+    sim.add_argument("scenario", help="scenario TOML file (see configs/scenarios/)")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
+    sim.add_argument("--runs", type=int, default=1, help="runs with seeds S, S+1, ... (default 1)")
+    sim.add_argument("--out", default="runs/sim", help="output directory (default runs/sim)")
+    sim.add_argument("--jobs", type=int, default=1, help="runs flown in parallel (default 1)")
+    sim.add_argument(
+        "--solver", choices=["osqp", "daqp", "daqp-miqp"], help="override the QP solver"
+    )
+    sim.add_argument("--no-record", action="store_true", help="skip the rerun recordings")
+    sim.set_defaults(handler=cmd_sim)
+
+    figures = sub.add_parser("figures", help="draw the paper's figures from a run directory")
+    figures.add_argument("dir", help="directory holding *.rrd, summary.json, packing.json")
+    figures.set_defaults(handler=cmd_figures)
+
+    packing = sub.add_parser("packing", help="packing-density experiment (Figure 30)")
+    packing.add_argument("--sizes", type=int, nargs="+", default=[5, 10, 20, 30, 40, 50])
+    packing.add_argument("--seeds", type=int, default=1, help="seeds per size (default 1)")
+    packing.add_argument(
+        "--scenario", help="take parameters from this scenario instead of defaults"
+    )
+    packing.add_argument("--out", default="runs/packing", help="output directory")
+    packing.set_defaults(handler=cmd_packing)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        code: int = args.handler(args)
+    except ConfigError as err:
+        print(f"swarm-gcs: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("swarm-gcs: interrupted", file=sys.stderr)
+        return 130
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,496 @@
+"""PNG figures of recorded runs, drawn as in the paper (Bassolillo et al. 2020, figs. 6-31).
+
+`write_figures(run_dir)` reads every `*.rrd` in `run_dir` (through `gcs.recorder.load_run`), plus
+`summary.json` and `packing.json` when present, and writes:
+
+- per run `<run>_trajectories.png`, `<run>_snapshots.png`, `<run>_distances_uav<id>.png` (from
+  the first UAV and the last, or those asked for), `<run>_d_mean.png`, `<run>_controls.png`;
+- once `solve_time_histogram.png` (every recorded MPC solve of every run) and
+  `packing_density.png` (Figure 30) if `packing.json` exists.
+
+The series drawn are computed by the small pure functions at the top, which the tests check.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+import numpy as np
+from matplotlib.axes import Axes
+
+# Figures are built as plain `Figure` objects, never through pyplot: no global figure state, no
+# GUI backend, nothing to close; savefig renders with Agg.
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle
+from numpy.typing import NDArray
+
+from gcs.recorder import RunData, load_run
+from gcs.trace import BoolArray, FloatArray, IntArray
+
+_log = logging.getLogger(__name__)
+
+_DPI = 120
+_SNAPSHOT_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
+
+
+# ---------------------------------------------------------------------------------------------
+# Pure series
+
+
+def distance_series(positions: FloatArray, ref: int) -> FloatArray:
+    """(T, N, 2) positions -> (T, N) distance of every vehicle from row `ref` (0 for itself)."""
+    return np.asarray(np.linalg.norm(positions - positions[:, ref : ref + 1, :], axis=-1))
+
+
+def visibility_series(
+    arcs: Sequence[IntArray], arc_visible: Sequence[BoolArray], ref: int, n: int
+) -> BoolArray:
+    """(T, N): True where row `ref` and row j share a visible DTG arc at that tick."""
+    out = np.zeros((len(arcs), n), dtype=np.bool_)
+    for k, (a, v) in enumerate(zip(arcs, arc_visible, strict=True)):
+        a = np.asarray(a, dtype=np.int64).reshape(-1, 2)
+        sel = a[np.asarray(v, dtype=np.bool_) & np.any(a == ref, axis=1)]
+        others = np.where(sel[:, 0] == ref, sel[:, 1], sel[:, 0])
+        out[k, others[(others >= 0) & (others < n)]] = True
+    return out
+
+
+def true_intervals(mask: BoolArray) -> list[tuple[int, int]]:
+    """Maximal runs of True in a 1-D mask as (start, stop) index pairs, stop exclusive."""
+    m = np.concatenate([[False], np.asarray(mask, dtype=np.bool_), [False]])
+    edges = np.flatnonzero(m[1:] != m[:-1])
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def split_by_mask(values: FloatArray, mask: BoolArray) -> tuple[FloatArray, FloatArray]:
+    """(on, off) copies of `values`, NaN outside their part. Each `on` run is extended by one
+    sample at its ends so the solid and dashed pieces of one curve meet."""
+    v = np.asarray(values, dtype=np.float64)
+    on_mask = np.zeros(v.shape, dtype=np.bool_)
+    for a, b in true_intervals(mask):
+        on_mask[max(a - 1, 0) : min(b + 1, v.size)] = True
+    on = np.where(on_mask, v, np.nan)
+    off = np.where(np.asarray(mask, dtype=np.bool_), np.nan, v)
+    return on, off
+
+
+def snapshot_indices(times: FloatArray, count: int = 5) -> IntArray:
+    """`count` ticks evenly spread in time, first and last included, without repeats."""
+    if times.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    wanted = np.linspace(times[0], times[-1], max(count, 1))
+    idx = np.searchsorted(times, wanted).clip(0, times.size - 1)
+    return np.unique(idx).astype(np.int64)
+
+
+def subswarm_change_indices(subswarm: IntArray, count: int = 6) -> IntArray:
+    """Ticks where the number of sub-swarms changes (the paper's snapshot instants), thinned to
+    at most `count`; evenly spread ticks when it never changes."""
+    t = subswarm.shape[0]
+    if t == 0:
+        return np.zeros(0, dtype=np.int64)
+    groups = np.array([np.unique(row[row >= 0]).size for row in subswarm])
+    changes = np.flatnonzero(np.diff(groups) != 0) + 1
+    if changes.size == 0:
+        return np.unique(np.linspace(0, t - 1, min(count, t)).astype(np.int64))
+    pick = np.unique(np.linspace(0, changes.size - 1, min(count, changes.size)).astype(np.int64))
+    return np.asarray(changes[pick], dtype=np.int64)
+
+
+def distance_rows(ids: IntArray, wanted: Sequence[int] | None = None) -> list[int]:
+    """Rows whose distance figures are drawn: the agents `wanted` (ids) that exist, else UAV 1
+    (the first row) and the last one, as the paper's figures 17-18 do."""
+    if ids.size < 2:
+        return []
+    if wanted is not None:
+        return [int(np.flatnonzero(ids == w)[0]) for w in dict.fromkeys(wanted) if w in ids]
+    return [0, int(ids.size - 1)]
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures (each returns the Figure; `write_figures` saves and closes it)
+
+
+def _subplots(rows: int = 1, cols: int = 1, **kw: Any) -> tuple[Figure, Any]:
+    fig = Figure(figsize=kw.pop("figsize", (8, 5)))
+    return fig, fig.subplots(rows, cols, **kw)
+
+
+def _vehicle_colors(n: int) -> NDArray[np.float64]:
+    cmap = matplotlib.colormaps["tab10" if n <= 10 else "turbo"]
+    return np.asarray(
+        [cmap(i % 10) if n <= 10 else cmap(i / max(n - 1, 1)) for i in range(n)], dtype=np.float64
+    )
+
+
+def _draw_mission(ax: Axes, run: RunData) -> None:
+    for x, y, r in run.mission.obstacles:
+        ax.add_patch(Circle((x, y), r, facecolor="none", edgecolor="red", linewidth=1.5))
+    tgt = run.mission.target
+    if np.all(np.isfinite(tgt)):
+        ax.plot(tgt[0], tgt[1], marker="*", color="gold", markeredgecolor="k", markersize=14)
+        r = run.mission.arrival_radius_m
+        if np.isfinite(r) and r > 0:
+            ax.add_patch(Circle(tuple(tgt), r, facecolor="none", edgecolor="goldenrod", ls=":"))
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x east [m]")
+    ax.set_ylabel("y north [m]")
+    ax.grid(True, alpha=0.3)
+
+
+def _draw_arcs(ax: Axes, run: RunData, k: int, *, hidden: bool = False) -> None:
+    pos = run.positions[k]
+    for (i, j), vis in zip(run.arcs[k], run.arc_visible[k], strict=True):
+        if vis:
+            ax.plot(*pos[[i, j]].T, color="green", linewidth=0.9, zorder=2)
+        elif hidden:
+            ax.plot(*pos[[i, j]].T, color="grey", linewidth=0.6, ls="--", zorder=1)
+
+
+def plot_trajectories(run: RunData, snapshots: int = 5) -> Figure:
+    """Figs. 6/11/15: tracks, obstacles in red, markers and green DTG arcs at a few instants."""
+    fig, ax = _subplots(figsize=(8, 7))
+    colors = _vehicle_colors(run.n)
+    for i in range(run.n):
+        ax.plot(*run.positions[:, i].T, color=colors[i], linewidth=1.0, label=f"UAV {run.ids[i]}")
+    for s, k in enumerate(snapshot_indices(run.times, snapshots)):
+        _draw_arcs(ax, run, int(k))
+        marker = _SNAPSHOT_MARKERS[s % len(_SNAPSHOT_MARKERS)]
+        ax.scatter(
+            run.positions[k, :, 0],
+            run.positions[k, :, 1],
+            c=colors,
+            marker=marker,
+            s=30,
+            zorder=3,
+            edgecolors="k",
+            linewidths=0.4,
+        )
+        ok = run.positions[k][np.all(np.isfinite(run.positions[k]), axis=1)]
+        if ok.size:
+            # label beside the swarm, not on it: the markers are what the figure is about
+            anchor = (float(ok[:, 0].max()), float(ok[:, 1].mean()))
+            ax.annotate(
+                f"t={run.times[k]:.0f} s",
+                anchor,
+                textcoords="offset points",
+                xytext=(8, 0),
+                ha="left",
+                va="center",
+                fontsize=8,
+                bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "none", "alpha": 0.8},
+            )
+    _draw_mission(ax, run)
+    ax.set_title(f"{run.mission.name}: trajectories and DTG snapshots")
+    if run.n <= 12:
+        ax.legend(fontsize=7, loc="best")
+    return fig
+
+
+def plot_snapshots(run: RunData, count: int = 6) -> Figure:
+    """Figs. 8/12/16: the swarm at the instants its sub-swarms change, coloured by sub-swarm;
+    visible arcs green, arcs pruned by an obstacle dashed grey."""
+    idx = subswarm_change_indices(run.subswarm, count)
+    cols = min(3, max(idx.size, 1))
+    rows = int(np.ceil(max(idx.size, 1) / cols))
+    fig, axes = _subplots(rows, cols, figsize=(4.2 * cols, 4.0 * rows), squeeze=False)
+    palette = matplotlib.colormaps["tab10"]
+    for ax, k in zip(axes.flat, idx, strict=False):
+        k = int(k)
+        _draw_arcs(ax, run, k, hidden=True)
+        ax.scatter(
+            run.positions[k, :, 0],
+            run.positions[k, :, 1],
+            c=[palette(int(s) % 10) for s in run.subswarm[k]],
+            s=25,
+            zorder=3,
+            edgecolors="k",
+            linewidths=0.4,
+        )
+        for i in range(run.n):
+            ax.annotate(
+                str(run.ids[i]),
+                run.positions[k, i],
+                fontsize=6,
+                textcoords="offset points",
+                xytext=(3, 3),
+            )
+        _draw_mission(ax, run)
+        groups = np.unique(run.subswarm[k][run.subswarm[k] >= 0]).size
+        ax.set_title(f"t={run.times[k]:.1f} s, {groups} sub-swarm(s)", fontsize=9)
+        ax.set_aspect("equal", adjustable="box")  # fixed limits below: let the box adapt
+        _zoom(ax, run.positions[k], margin=3 * run.mission.desired_distance_m)
+    for ax in list(axes.flat)[idx.size :]:
+        ax.set_visible(False)
+    fig.suptitle(f"{run.mission.name}: swarm snapshots")
+    fig.tight_layout()
+    return fig
+
+
+def _zoom(ax: Axes, pos: FloatArray, margin: float) -> None:
+    ok = pos[np.all(np.isfinite(pos), axis=1)]
+    if ok.size == 0:
+        return
+    m = margin if np.isfinite(margin) and margin > 0 else 50.0
+    lo, hi = ok.min(axis=0) - m, ok.max(axis=0) + m
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+
+
+def plot_distances(run: RunData, ref: int) -> Figure:
+    """Figs. 7/13/17: distance of UAV `ref` (row) from every other: solid while the pair is a
+    visible DTG arc, dashed grey when not, dashed coloured if never visible; d_bar dotted red."""
+    fig, ax = _subplots(figsize=(9, 4.5))
+    dist = distance_series(run.positions, ref)
+    visible = visibility_series(run.arcs, run.arc_visible, ref, run.n)
+    colors = _vehicle_colors(run.n)
+    me = run.ids[ref]
+    for j in range(run.n):
+        if j == ref:
+            continue
+        label = f"$d_{{{me},{run.ids[j]}}}$"
+        if not visible[:, j].any():
+            ax.plot(run.times, dist[:, j], ls="--", color=colors[j], label=label + " (never)")
+            continue
+        on, off = split_by_mask(dist[:, j], visible[:, j])
+        ax.plot(run.times, on, ls="-", color=colors[j], label=label)
+        ax.plot(run.times, off, ls="--", color="grey", linewidth=0.8)
+    ax.axhline(run.mission.desired_distance_m, ls=":", color="red", label=r"$\bar d$")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("distance [m]")
+    ax.set_title(f"{run.mission.name}: distances from UAV {me}")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, ncol=2, loc="best")
+    return fig
+
+
+def plot_d_mean(run: RunData) -> Figure:
+    """Figs. 9/14/19: d_mean over visible arcs (blue) against d_bar (red dotted)."""
+    fig, ax = _subplots(figsize=(9, 4))
+    ax.plot(run.times, run.d_mean, color="tab:blue", label=r"$d_{mean}$")
+    ax.axhline(run.mission.desired_distance_m, ls=":", color="red", label=r"$\bar d$")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("distance [m]")
+    ax.set_title(f"{run.mission.name}: mean distance between visible aircraft")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    return fig
+
+
+def plot_controls(run: RunData) -> Figure:
+    """Fig. 10: the TTCAA control signals u_psi and u_V of every vehicle."""
+    fig, (a1, a2) = _subplots(2, 1, figsize=(9, 6), sharex=True)
+    colors = _vehicle_colors(run.n)
+    for i in range(run.n):
+        a1.plot(run.times, run.u_heading[:, i], color=colors[i], lw=0.8, label=f"UAV {run.ids[i]}")
+        a2.plot(run.times, run.u_speed[:, i], color=colors[i], lw=0.8)
+    a1.set_ylabel(r"$u_\psi$ [rad/s]")
+    a2.set_ylabel(r"$u_V$ [m/s$^2$]")
+    a2.set_xlabel("time [s]")
+    for a in (a1, a2):
+        a.grid(True, alpha=0.3)
+    if run.n <= 12:
+        a1.legend(fontsize=7, ncol=min(run.n, 5), loc="best")
+    a1.set_title(f"{run.mission.name}: control signals")
+    return fig
+
+
+@dataclass(frozen=True)
+class SolveStats:
+    """Per-run MPC solve-time figures from summary.json, milliseconds."""
+
+    name: str
+    p50: float
+    p99: float
+    max: float
+
+
+def read_solve_stats(summary_path: Path) -> list[SolveStats]:
+    """The `mpc_solve_ms` of every run in a summary.json; runs without it are skipped."""
+    data = json.loads(summary_path.read_text())
+    out = []
+    for k, run in enumerate(data.get("runs", [])):
+        ms = run.get("mpc_solve_ms")
+        if not isinstance(ms, dict):
+            continue
+        name = f"{run.get('scenario', 'run')}-{run.get('seed', k)}"
+        try:
+            out.append(SolveStats(name, float(ms["p50"]), float(ms["p99"]), float(ms["max"])))
+        except (KeyError, TypeError, ValueError):
+            continue
+    return out
+
+
+def plot_solve_histogram(samples: FloatArray, stats: Sequence[SolveStats] = ()) -> Figure:
+    """Fig. 31: occurrences of the MPC solve time over all recorded runs; p50/p99/max marked
+    (from summary.json when given, else from the samples)."""
+    fig, ax = _subplots(figsize=(8, 4.5))
+    s = samples[np.isfinite(samples)]
+    if s.size:
+        ax.hist(s, bins=60, color="tab:blue", alpha=0.8)
+        ax.set_yscale("log")
+    if stats:
+        p50 = float(np.median([x.p50 for x in stats]))
+        p99 = max(x.p99 for x in stats)
+        worst = max(x.max for x in stats)
+        source = "summary.json"
+    elif s.size:
+        p50, p99, worst = (float(v) for v in np.percentile(s, [50, 99, 100]))
+        source = "samples"
+    else:
+        p50 = p99 = worst = float("nan")
+        source = "no data"
+    for v, name, style in (
+        (p50, "p50", "-"),
+        (p99, "p99 (worst run)" if stats else "p99", "--"),
+        (worst, "max", ":"),
+    ):
+        if np.isfinite(v):
+            ax.axvline(v, color="k", ls=style, lw=1, label=f"{name} = {v:.3f} ms")
+    ax.set_xlabel("MPC solve time [ms]")
+    ax.set_ylabel("occurrences")
+    ax.set_title(f"MPC solve time, {s.size} solves (marks from {source})")
+    ax.grid(True, alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
+    return fig
+
+
+@dataclass(frozen=True)
+class PackingResult:
+    n: int
+    density_min: float
+    density_max: float
+    n_triangles: int | None
+
+
+def read_packing(path: Path) -> tuple[float, list[PackingResult]]:
+    """packing.json -> (desired distance, results sorted by N)."""
+    data = json.loads(path.read_text())
+    results = [
+        PackingResult(
+            n=int(r["n"]),
+            density_min=float(r["density_min"]),
+            density_max=float(r["density_max"]),
+            n_triangles=int(r["n_triangles"]) if r.get("n_triangles") is not None else None,
+        )
+        for r in data.get("results", [])
+    ]
+    return float(data.get("desired_distance_m", float("nan"))), sorted(results, key=lambda r: r.n)
+
+
+def plot_packing(desired_distance_m: float, results: Sequence[PackingResult]) -> Figure:
+    """Fig. 30: minimum (blue) and maximum (red) packing density of obstacle-free swarms per N."""
+    fig, ax = _subplots(figsize=(max(6.0, 0.7 * len(results) + 2), 4.5))
+    x = np.arange(len(results))
+    w = 0.38
+    ax.bar(x - w / 2, [r.density_min for r in results], w, color="tab:blue", label="min")
+    ax.bar(x + w / 2, [r.density_max for r in results], w, color="tab:red", label="max")
+    ax.axhline(1.0, color="k", lw=0.8, ls=":")
+    ax.set_xticks(x)
+    ax.set_xticklabels(
+        [
+            f"{r.n}" + (f"\n$n_\\Delta$={r.n_triangles}" if r.n_triangles is not None else "")
+            for r in results
+        ],
+        fontsize=8,
+    )
+    ax.set_xlabel("number of aircraft N")
+    ax.set_ylabel("packing density")
+    ax.set_title(f"Packing density without obstacles ($\\bar d$ = {desired_distance_m:g} m)")
+    top = max([r.density_max for r in results] + [1.0])
+    ax.set_ylim(0.0, 1.25 * top)  # headroom for the legend above the bars
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.legend(loc="upper center", ncol=2)
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _save(fig: Figure, path: Path, written: list[Path]) -> None:
+    fig.savefig(path, dpi=_DPI, bbox_inches="tight")
+    written.append(path)
+
+
+def run_figures(
+    run: RunData, stem: str, out_dir: Path, distance_uavs: Sequence[int] | None = None
+) -> list[Path]:
+    """The per-run PNG set, named `<stem>_<figure>.png`."""
+    written: list[Path] = []
+    if run.times.size == 0 or run.n == 0:
+        _log.warning("%s: no frames recorded, no per-run figures", stem)
+        return written
+    _save(plot_trajectories(run), out_dir / f"{stem}_trajectories.png", written)
+    _save(plot_snapshots(run), out_dir / f"{stem}_snapshots.png", written)
+    for ref in distance_rows(run.ids, distance_uavs):
+        path = out_dir / f"{stem}_distances_uav{run.ids[ref]}.png"
+        _save(plot_distances(run, ref), path, written)
+    _save(plot_d_mean(run), out_dir / f"{stem}_d_mean.png", written)
+    _save(plot_controls(run), out_dir / f"{stem}_controls.png", written)
+    return written
+
+
+def write_figures(
+    run_dir: Path, out_dir: Path | None = None, distance_uavs: Sequence[int] | None = None
+) -> list[Path]:
+    """Draw every figure for the runs in `run_dir`; PNGs go to `out_dir` (default
+    `run_dir/figures`). `distance_uavs`: agent ids whose distance figures are drawn (default the
+    first and the last). Returns the files written. A run that cannot be read is logged and
+    skipped, so one bad file does not cost the others their figures."""
+    run_dir = Path(run_dir)
+    out = Path(out_dir) if out_dir is not None else run_dir / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    samples: list[FloatArray] = []
+    for rrd in sorted(run_dir.glob("*.rrd")):
+        try:
+            run = load_run(rrd)
+        except Exception as exc:  # a corrupt or foreign file: say so, draw the rest
+            _log.warning("%s: not drawn (%s)", rrd.name, exc)
+            continue
+        samples.append(run.solve_ms.reshape(-1))
+        written.extend(run_figures(run, rrd.stem, out, distance_uavs))
+    summary = run_dir / "summary.json"
+    stats = read_solve_stats(summary) if summary.is_file() else []
+    if samples or stats:
+        all_samples = np.concatenate(samples) if samples else np.zeros(0)
+        _save(plot_solve_histogram(all_samples, stats), out / "solve_time_histogram.png", written)
+    packing = run_dir / "packing.json"
+    if packing.is_file():
+        d_bar, results = read_packing(packing)
+        if results:
+            _save(plot_packing(d_bar, results), out / "packing_density.png", written)
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m gcs.figures DIR`: what `swarm-gcs figures DIR` calls."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Write the paper's figures for recorded runs.")
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("--out", type=Path, default=None, help="default: RUN_DIR/figures")
+    parser.add_argument(
+        "--uav",
+        type=int,
+        action="append",
+        default=None,
+        help="agent id whose distance figure is drawn (repeatable; default first and last)",
+    )
+    args: Any = parser.parse_args(argv)
+    if not args.run_dir.is_dir():
+        parser.error(f"{args.run_dir}: not a directory")
+    for path in write_figures(args.run_dir, args.out, args.uav):
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,812 @@
+"""Record a run with rerun, on simulation time, and read it back.
+
+One `RunRecorder` per run, wrapping its own `rr.RecordingStream` (never the global one). Two
+layers are written:
+
+- for the viewer: `world/...` (map: obstacles, target, vehicles, DTG arcs, MPC predictions),
+  `metrics/...`, `distances/<id_i>/<id_j>`, `controls/...`, `solver/...`, `state/...`, `events`;
+- for tools: `trace/mission` (static) and `trace/frame` (one row per tick), the `SwarmFrame`
+  fields in float64, so `load_run` gives back exactly what was logged (the viewer layer stores
+  positions as float32).
+
+Frames are buffered and sent column-wise every `batch_frames` ticks: one `send_columns` per
+entity per batch costs about what one `log` call costs, which keeps recording out of the
+simulator's real-time budget. A live ground station passes a small `batch_frames`.
+"""
+
+from __future__ import annotations
+
+import logging
+import uuid
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Self
+
+import numpy as np
+import pyarrow as pa  # type: ignore[import-untyped]  # rerun-sdk's own dependency
+import rerun as rr
+import rerun.blueprint as rrb
+from numpy.typing import NDArray
+from rerun.sinks import LogSinkLike
+
+from gcs.trace import BoolArray, FloatArray, IntArray, MissionGeometry, SwarmFrame
+
+_log = logging.getLogger(__name__)
+
+APPLICATION_ID = "meshswarm"
+TIMELINE = "sim_time"
+
+# Sub-swarm colours (matplotlib tab10), cycled by label.
+SUBSWARM_COLORS: NDArray[np.uint8] = np.array(
+    [
+        [31, 119, 180],
+        [255, 127, 14],
+        [44, 160, 44],
+        [214, 39, 40],
+        [148, 103, 189],
+        [140, 86, 75],
+        [227, 119, 194],
+        [127, 127, 127],
+        [188, 189, 34],
+        [23, 190, 207],
+    ],
+    dtype=np.uint8,
+)
+SUBSWARM_COLORS.flags.writeable = False  # shared module constant: nobody may edit it
+_VISIBLE_ARC_COLOR = (0, 170, 0)
+_HIDDEN_ARC_COLOR = (150, 150, 150)
+_OBSTACLE_COLOR = (220, 40, 40)
+_TARGET_COLOR = (230, 160, 0)
+_ARROW_SECONDS = 1.0
+"""A heading arrow is the distance flown in this time at the current speed."""
+
+# The trace/frame fields and their dtypes: the contract between RunRecorder and load_run.
+_FRAME_FLOAT = ("positions", "speeds", "headings", "u_speed", "u_heading", "solve_ms", "predicted")
+_FRAME_INT = ("arcs", "subswarm")
+_FRAME_BOOL = ("arc_visible", "slack_used", "fallback")
+
+
+def vehicle_path(agent_id: int) -> str:
+    """Entity path of one vehicle on the map."""
+    return f"world/uav/{agent_id}"
+
+
+def distance_path(id_i: int, id_j: int) -> str:
+    """Entity path of the distance series between two vehicles (by agent id)."""
+    return f"distances/{id_i}/{id_j}"
+
+
+def default_blueprint() -> rrb.Blueprint:
+    """Map on the left; d_mean, distances and solver health on the right; controls and events
+    in tabs, so `rerun run.rrd` opens ready to read."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            # Origin at the root so the y-flip logged on "world" applies (a transform logged
+            # at a view's own origin is not).
+            rrb.Spatial2DView(origin="/", contents="/world/**", name="Map"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="metrics", name="d_mean vs d_bar"),
+                rrb.TimeSeriesView(origin="distances", name="Pairwise distances"),
+                rrb.Tabs(
+                    rrb.TimeSeriesView(origin="solver/solve_ms", name="MPC solve ms"),
+                    rrb.TimeSeriesView(
+                        origin="solver",
+                        contents=["$origin/slack/**", "$origin/fallback/**"],
+                        name="Slack / fallback",
+                    ),
+                    rrb.TimeSeriesView(origin="controls/u_heading", name="u_psi"),
+                    rrb.TimeSeriesView(origin="controls/u_speed", name="u_V"),
+                    rrb.TimeSeriesView(origin="state/speed", name="Speed"),
+                    rrb.TextLogView(origin="events", name="Events"),
+                ),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Sanitising: odd input is coerced, never raised on, so a recording never stops a run.
+
+
+def _vec(a: Any, n: int, dtype: type, fill: Any) -> NDArray[Any]:
+    """`a` as a 1-D array of length `n`: truncated or padded with `fill`."""
+    flat: NDArray[Any] = np.asarray(a if a is not None else [], dtype=dtype).reshape(-1)
+    out: NDArray[Any] = np.full(n, fill, dtype=dtype)
+    k = min(n, flat.size)
+    out[:k] = flat[:k]
+    return out
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """A copied, shape-checked SwarmFrame (the caller may reuse its arrays in place)."""
+
+    time_s: float
+    positions: FloatArray
+    speeds: FloatArray
+    headings: FloatArray
+    u_speed: FloatArray
+    u_heading: FloatArray
+    arcs: IntArray
+    arc_visible: BoolArray
+    subswarm: IntArray
+    predicted: FloatArray
+    solve_ms: FloatArray
+    slack_used: BoolArray
+    fallback: BoolArray
+    d_mean_m: float
+
+    @property
+    def n(self) -> int:
+        return int(self.positions.shape[0])
+
+
+def _sanitize(frame: SwarmFrame) -> _Frame:
+    positions = np.array(frame.positions, dtype=np.float64).reshape(-1, 2)
+    n = positions.shape[0]
+    arcs = np.array(frame.arcs if frame.arcs is not None else [], dtype=np.int64).reshape(-1, 2)
+    visible = _vec(frame.arc_visible, arcs.shape[0], np.bool_, False)
+    keep = np.all((arcs >= 0) & (arcs < n), axis=1)  # drop arcs naming rows that do not exist
+    predicted = np.array(frame.predicted if frame.predicted is not None else [], dtype=np.float64)
+    if n == 0 or predicted.size == 0 or predicted.size % (2 * n) != 0:
+        predicted = np.full((n, 0, 2), np.nan)  # missing or malformed: no predictions
+    else:
+        predicted = predicted.reshape(n, -1, 2)
+    return _Frame(
+        time_s=float(frame.time_s),
+        positions=positions,
+        speeds=_vec(frame.speeds, n, np.float64, np.nan),
+        headings=_vec(frame.headings, n, np.float64, np.nan),
+        u_speed=_vec(frame.u_speed, n, np.float64, np.nan),
+        u_heading=_vec(frame.u_heading, n, np.float64, np.nan),
+        arcs=arcs[keep],
+        arc_visible=visible[keep],
+        subswarm=_vec(frame.subswarm, n, np.int64, 0),
+        predicted=predicted,
+        solve_ms=_vec(frame.solve_ms, n, np.float64, np.nan),
+        slack_used=_vec(frame.slack_used, n, np.bool_, False),
+        fallback=_vec(frame.fallback, n, np.bool_, False),
+        d_mean_m=float(frame.d_mean_m) if frame.d_mean_m is not None else float("nan"),
+    )
+
+
+def _arrow(values: NDArray[Any]) -> Any:
+    """A typed arrow array: rerun cannot infer the type of an empty numpy array and would drop
+    the component (e.g. a mission without obstacles, a batch of ticks without arcs)."""
+    return pa.array(values, type=pa.from_numpy_dtype(values.dtype))
+
+
+def _subswarm_colors(labels: IntArray) -> NDArray[np.uint8]:
+    return SUBSWARM_COLORS[np.mod(labels, len(SUBSWARM_COLORS))]
+
+
+def _arc_segments(f: _Frame, visible: bool) -> list[FloatArray]:
+    sel = f.arcs[f.arc_visible == visible]
+    return [f.positions[[i, j]] for i, j in sel]
+
+
+# ---------------------------------------------------------------------------------------------
+# Sinks: the .rrd file always; a viewer optionally (issue 5's --viewer / --connect).
+
+SinkFactory = Callable[[], Sequence[LogSinkLike]]
+"""Called once when the recorder opens; returns the extra sinks (besides the .rrd file)."""
+
+
+def viewer_sinks(
+    *, spawn: bool = False, connect_url: str | None = None, port: int = 9876
+) -> SinkFactory:
+    """Extra sinks for a live viewer: `spawn` starts a local viewer, `connect_url` streams to a
+    running one (e.g. "rerun+http://127.0.0.1:9876/proxy")."""
+
+    def factory() -> list[LogSinkLike]:
+        sinks: list[LogSinkLike] = []
+        url = connect_url
+        if spawn and url is None:
+            rr.spawn(port=port, connect=False)
+            url = f"rerun+http://127.0.0.1:{port}/proxy"
+        if url is not None:
+            sinks.append(rr.GrpcSink(url))
+        return sinks
+
+    return factory
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+class RunRecorder:
+    """Records one run to `path` (.rrd) on the `sim_time` timeline.
+
+    Use as a context manager (or call `close()`): what was logged reaches the file even when the
+    run raises. Logging never raises on odd input; problems are logged and counted in `errors`.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        recording_id: str | None = None,
+        name: str | None = None,
+        extra_sinks: SinkFactory | None = None,
+        blueprint: rrb.Blueprint | None = None,
+        batch_frames: int = 50,
+        record_pairwise_max_n: int = 60,
+        flush_timeout_s: float = 5.0,
+    ) -> None:
+        """
+        path: the .rrd file to write (overwritten).
+        recording_id: rerun recording id; a random UUID if None.
+        name: recording name shown in the viewer (e.g. "s1_n5-seed3").
+        extra_sinks: more sinks next to the file, e.g. `viewer_sinks(spawn=True)`.
+        blueprint: viewer layout; `default_blueprint()` if None.
+        batch_frames: ticks buffered before they are sent column-wise; 1-5 for live viewing
+            (each batch costs ~0.1-0.2 ms per entity, N=10 has ~120 entities).
+        record_pairwise_max_n: above this N, pairwise distance series are not recorded
+            (N(N-1)/2 entities); the trace still holds every position.
+        flush_timeout_s: the longest `flush()`/`close()` waits for the sinks (an unreachable
+            viewer must not hold up the end of a run).
+        """
+        self.path = Path(path)
+        self.errors = 0
+        self._batch_frames = max(1, int(batch_frames))
+        self._pairwise_max_n = record_pairwise_max_n
+        self._flush_timeout_s = flush_timeout_s
+        self._ids: IntArray | None = None
+        self._desired_distance = float("nan")
+        self._aircraft_radius = 1.0
+        self._buffer: list[_Frame] = []
+        self._last_time = 0.0
+        self._styled: set[str] = set()
+        self._closed = False
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec = rr.RecordingStream(
+            APPLICATION_ID,
+            recording_id=recording_id or str(uuid.uuid4()),
+            send_properties=True,
+        )
+        sinks: list[LogSinkLike] = [rr.FileSink(self.path)]
+        if extra_sinks is not None:
+            sinks.extend(extra_sinks())
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint or default_blueprint())
+        if name:
+            self.rec.send_recording_name(name)
+        # log_time/log_tick would make two recordings of one seed differ; sim_time is the clock.
+        self.rec.set_log_time_enabled(False)
+        self.rec.set_log_tick_enabled(False)
+
+    # -- context manager -----------------------------------------------------------------------
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc is not None:
+            self.log_event(
+                self._last_time,
+                f"run aborted: {exc_type.__name__ if exc_type else ''}: {exc}",
+                level="ERROR",
+            )
+        self.close()
+
+    # -- public API ----------------------------------------------------------------------------
+
+    def log_mission(self, mission: MissionGeometry) -> None:
+        """Static data: obstacles, target, arrival circle, ids; call once before the frames."""
+        try:
+            self._ids = np.asarray(mission.ids, dtype=np.int64).reshape(-1)
+            self._desired_distance = float(mission.desired_distance_m)
+            self._aircraft_radius = float(mission.aircraft_radius_m)
+            obstacles = np.asarray(mission.obstacles, dtype=np.float64).reshape(-1, 3)
+            target = np.asarray(mission.target, dtype=np.float64).reshape(2)
+            log = self.rec.log
+            # Rotate the map half a turn about x: the 2D view draws y down, the mission frame
+            # has y north.
+            log(
+                "world",
+                rr.Transform3D(rotation=rr.RotationAxisAngle(axis=[1, 0, 0], degrees=180.0)),
+                static=True,
+            )
+            log(
+                "world/obstacles",
+                rr.Ellipses2D(
+                    centers=obstacles[:, :2],
+                    half_sizes=np.repeat(obstacles[:, 2:3], 2, axis=1),
+                    colors=[_OBSTACLE_COLOR],
+                    line_radii=[1.0],
+                    draw_order=[10.0],
+                ),
+                static=True,
+            )
+            log(
+                "world/target",
+                rr.Points2D([target], colors=[_TARGET_COLOR], radii=[4.0], labels=["target"]),
+                static=True,
+            )
+            log(
+                "world/target/arrival",
+                rr.Ellipses2D(
+                    centers=[target],
+                    half_sizes=[[mission.arrival_radius_m] * 2],
+                    colors=[_TARGET_COLOR],
+                    line_radii=[0.5],
+                ),
+                static=True,
+            )
+            log(
+                "world/arcs/visible",
+                rr.LineStrips2D.from_fields(
+                    colors=[_VISIBLE_ARC_COLOR], radii=[0.6], draw_order=20.0
+                ),
+                static=True,
+            )
+            log(
+                "world/arcs/hidden",
+                rr.LineStrips2D.from_fields(
+                    colors=[_HIDDEN_ARC_COLOR], radii=[0.3], draw_order=19.0
+                ),
+                static=True,
+            )
+            for agent_id in self._ids:
+                log(
+                    vehicle_path(int(agent_id)),
+                    rr.Points2D.from_fields(
+                        labels=[str(agent_id)], radii=[self._aircraft_radius], draw_order=30.0
+                    ),
+                    static=True,
+                )
+            log(
+                "metrics/d_bar",
+                rr.SeriesLines(names=["d_bar"], colors=[[220, 40, 40]]),
+                static=True,
+            )
+            log(
+                "metrics/d_mean",
+                rr.SeriesLines(names=["d_mean"], colors=[[31, 119, 180]]),
+                static=True,
+            )
+            log(
+                "trace/mission",
+                rr.AnyValues(
+                    name=mission.name,
+                    target=_arrow(target),
+                    arrival_radius_m=float(mission.arrival_radius_m),
+                    obstacles=_arrow(obstacles.reshape(-1)),
+                    desired_distance_m=self._desired_distance,
+                    aircraft_radius_m=self._aircraft_radius,
+                    ids=_arrow(self._ids),
+                    drop_untyped_nones=False,
+                ),
+                static=True,
+            )
+        except Exception:
+            self._failed("log_mission")
+
+    def log_frame(self, frame: SwarmFrame) -> None:
+        """One guidance tick. Buffered; sent every `batch_frames` ticks and on close."""
+        if self._closed:
+            return
+        try:
+            f = _sanitize(frame)
+            self._buffer.append(f)
+            self._last_time = f.time_s
+        except Exception:
+            self._failed("log_frame")
+            return
+        if len(self._buffer) >= self._batch_frames:
+            self._send_buffer()
+
+    def log_event(
+        self, time_s: float, text: str, *, level: str = "INFO", agent_id: int | None = None
+    ) -> None:
+        """A text event (mode change, link lost, arming, ...) at `time_s` of sim_time."""
+        if self._closed:
+            return
+        try:
+            path = "events" if agent_id is None else f"events/uav/{agent_id}"
+            prefix = "" if agent_id is None else f"[{agent_id}] "
+            self.rec.set_time(TIMELINE, duration=float(time_s))
+            self.rec.log(path, rr.TextLog(prefix + text, level=level))
+        except Exception:
+            self._failed("log_event")
+
+    def log_scalars(self, time_s: float, values: Mapping[str, float]) -> None:
+        """Extra series (e.g. an agent's diagnostics), entity path -> value, at `time_s`."""
+        if self._closed:
+            return
+        try:
+            self.rec.set_time(TIMELINE, duration=float(time_s))
+            for path, value in values.items():
+                self.rec.log(path, rr.Scalars(float(value)))
+        except Exception:
+            self._failed("log_scalars")
+
+    def flush(self) -> None:
+        """Send the buffered frames and wait until they reach the sinks."""
+        self._send_buffer()
+        try:
+            self.rec.flush(timeout_sec=self._flush_timeout_s)
+        except Exception:
+            self._failed("flush")
+
+    def close(self) -> None:
+        """Flush and finalise the file (its footer is written). Idempotent."""
+        if self._closed:
+            return
+        self.flush()
+        self._closed = True
+        try:
+            # Replacing the sinks finalises the file sink (footer written, file closed).
+            self.rec.disconnect()
+        except Exception:
+            self._failed("close")
+
+    # -- internals -----------------------------------------------------------------------------
+
+    def _failed(self, where: str) -> None:
+        self.errors += 1
+        # Full traceback once, then one line each time: a broken tick must not flood the log.
+        _log.warning(
+            "recorder: %s failed (%d so far)", where, self.errors, exc_info=self.errors == 1
+        )
+
+    def _vehicle_ids(self, n: int) -> IntArray:
+        if self._ids is not None and self._ids.size == n:
+            return self._ids
+        return np.arange(1, n + 1, dtype=np.int64)
+
+    def _send(self, path: str, times: FloatArray, columns: Sequence[rr.ComponentColumn]) -> None:
+        try:
+            self.rec.send_columns(
+                path, indexes=[rr.TimeColumn(TIMELINE, duration=times)], columns=columns
+            )
+        except Exception:
+            self._failed(f"send {path}")
+
+    def _style_once(self, path: str, name: str) -> None:
+        if path not in self._styled:
+            self._styled.add(path)
+            self.rec.log(path, rr.SeriesLines(names=[name]), static=True)
+
+    def _send_buffer(self) -> None:
+        frames, self._buffer = self._buffer, []
+        if not frames:
+            return
+        try:
+            self._send_frames(frames)
+        except Exception:
+            self._failed("send frames")
+
+    def _send_frames(self, frames: list[_Frame]) -> None:
+        times = np.array([f.time_s for f in frames], dtype=np.float64)
+        self._send_trace(frames, times)
+        self._send_map(frames, times)
+        self._send_series(frames, times)
+
+    def _send_trace(self, frames: list[_Frame], times: FloatArray) -> None:
+        cols: list[rr.ComponentColumn] = []
+
+        def add(name: str, parts: list[NDArray[Any]], dtype: type) -> None:
+            flat: NDArray[Any] = np.concatenate([p.reshape(-1) for p in parts]).astype(dtype)
+            col = rr.AnyBatchValue.column(name, _arrow(flat), drop_untyped_nones=False)
+            if col is not None:
+                cols.append(col.partition([p.size for p in parts]))
+
+        add("time_s", [np.array([f.time_s]) for f in frames], np.float64)
+        add("d_mean_m", [np.array([f.d_mean_m]) for f in frames], np.float64)
+        add("n_pred", [np.array([f.predicted.shape[1]]) for f in frames], np.int64)
+        for names, dtype in (
+            (_FRAME_FLOAT, np.float64),
+            (_FRAME_INT, np.int64),
+            (_FRAME_BOOL, np.bool_),
+        ):
+            for name in names:
+                add(name, [getattr(f, name) for f in frames], dtype)
+        self._send("trace/frame", times, cols)
+
+    def _send_map(self, frames: list[_Frame], times: FloatArray) -> None:
+        n = max(f.n for f in frames)
+        ids = self._vehicle_ids(n)
+        for i in range(n):
+            rows = [f for f in frames if f.n > i]
+            # the swarm changed size within the batch: this vehicle skips the short ticks
+            t = times if len(rows) == len(frames) else np.array([f.time_s for f in rows])
+            pos = np.array([f.positions[i] for f in rows])
+            heading = np.array([f.headings[i] for f in rows])
+            speed = np.nan_to_num(np.array([f.speeds[i] for f in rows]), nan=0.0)
+            vec = (speed * _ARROW_SECONDS)[:, None] * np.stack(
+                [np.cos(heading), np.sin(heading)], axis=1
+            )
+            colors = _subswarm_colors(np.array([f.subswarm[i] for f in rows]))
+            path = vehicle_path(int(ids[i]))
+            self._send(
+                path,
+                t,
+                [
+                    *rr.Points2D.columns(positions=pos, colors=colors),
+                    *rr.Arrows2D.columns(origins=pos, vectors=np.nan_to_num(vec), colors=colors),
+                ],
+            )
+            strips: list[FloatArray] = []
+            lengths: list[int] = []
+            for f in rows:
+                p = f.predicted[i] if f.predicted.shape[1] else np.zeros((0, 2))
+                p = p[np.all(np.isfinite(p), axis=1)]
+                if p.shape[0] >= 2:
+                    strips.append(p)
+                lengths.append(1 if p.shape[0] >= 2 else 0)
+            self._send(
+                f"{path}/predicted",
+                t,
+                list(rr.LineStrips2D.columns(strips=strips).partition(lengths)),
+            )
+        for visible, leaf in ((True, "visible"), (False, "hidden")):
+            segs = [_arc_segments(f, visible) for f in frames]
+            flat = [s for row in segs for s in row]
+            self._send(
+                f"world/arcs/{leaf}",
+                times,
+                list(rr.LineStrips2D.columns(strips=flat).partition([len(r) for r in segs])),
+            )
+
+    def _send_series(self, frames: list[_Frame], times: FloatArray) -> None:
+        def scalars(path: str, values: FloatArray, t: FloatArray = times) -> None:
+            self._send(path, t, list(rr.Scalars.columns(scalars=values)))
+
+        scalars("metrics/d_mean", np.array([f.d_mean_m for f in frames]))
+        scalars("metrics/d_bar", np.full(len(frames), self._desired_distance))
+        n = max(f.n for f in frames)
+        ids = self._vehicle_ids(n)
+        same_n = [f for f in frames if f.n == n]
+        t_n = np.array([f.time_s for f in same_n])
+        per_vehicle: tuple[tuple[str, str], ...] = (
+            ("controls/u_heading", "u_heading"),
+            ("controls/u_speed", "u_speed"),
+            ("state/speed", "speeds"),
+            ("solver/solve_ms", "solve_ms"),
+            ("solver/slack", "slack_used"),
+            ("solver/fallback", "fallback"),
+        )
+        for prefix, attr in per_vehicle:
+            matrix = np.array([getattr(f, attr) for f in same_n], dtype=np.float64)
+            for i in range(n):
+                path = f"{prefix}/{ids[i]}"
+                self._style_once(path, f"{attr} {ids[i]}")
+                scalars(path, matrix[:, i], t_n)
+        if n < 2 or n > self._pairwise_max_n:
+            return
+        pos = np.array([f.positions for f in same_n])  # (T, N, 2)
+        dist = pairwise_distances(pos)
+        for i in range(n):
+            for j in range(i + 1, n):
+                path = distance_path(int(ids[i]), int(ids[j]))
+                self._style_once(path, f"d({ids[i]},{ids[j]})")
+                scalars(path, dist[:, i, j], t_n)
+
+
+def pairwise_distances(positions: FloatArray) -> FloatArray:
+    """(T, N, 2) positions -> (T, N, N) centre distances."""
+    diff = positions[:, :, None, :] - positions[:, None, :, :]
+    return np.asarray(np.linalg.norm(diff, axis=-1), dtype=np.float64)
+
+
+# ---------------------------------------------------------------------------------------------
+# Read-back
+
+
+@dataclass(frozen=True)
+class RunData:
+    """A recorded run as arrays; T ticks, N vehicles (row order of `mission.ids`)."""
+
+    mission: MissionGeometry
+    times: FloatArray
+    """(T,) sim_time of each tick, seconds, increasing."""
+    positions: FloatArray
+    """(T, N, 2) metres; NaN where a vehicle was missing from a tick."""
+    speeds: FloatArray
+    headings: FloatArray
+    u_speed: FloatArray
+    u_heading: FloatArray
+    solve_ms: FloatArray
+    """(T, N) each; NaN where missing."""
+    subswarm: IntArray
+    slack_used: BoolArray
+    fallback: BoolArray
+    """(T, N) each."""
+    d_mean: FloatArray
+    """(T,) eq. 30 as logged."""
+    arcs: list[IntArray] = field(repr=False)
+    """Per tick, (M_t, 2) row-index pairs."""
+    arc_visible: list[BoolArray] = field(repr=False)
+    """Per tick, (M_t,) visibility of each arc."""
+    predicted: list[FloatArray] = field(repr=False)
+    """Per tick, (N, n_p, 2) predicted positions."""
+    events: list[tuple[float, str, str]] = field(default_factory=list, repr=False)
+    """(time_s, level, text) of every logged event, in time order."""
+
+    @property
+    def n(self) -> int:
+        return int(self.positions.shape[1])
+
+    @property
+    def ids(self) -> IntArray:
+        return self.mission.ids
+
+    def frame(self, k: int) -> SwarmFrame:
+        """Tick `k` as the SwarmFrame that was logged (for metrics computed from a recording)."""
+        return SwarmFrame(
+            time_s=float(self.times[k]),
+            positions=self.positions[k],
+            speeds=self.speeds[k],
+            headings=self.headings[k],
+            u_speed=self.u_speed[k],
+            u_heading=self.u_heading[k],
+            arcs=self.arcs[k],
+            arc_visible=self.arc_visible[k],
+            subswarm=self.subswarm[k],
+            predicted=self.predicted[k],
+            solve_ms=self.solve_ms[k],
+            slack_used=self.slack_used[k],
+            fallback=self.fallback[k],
+            d_mean_m=float(self.d_mean[k]),
+        )
+
+
+def _column_rows(batch: Any, name: str) -> list[NDArray[Any]] | None:
+    """The rows of a list-typed component column as numpy arrays, or None if absent."""
+    if name not in batch.schema.names:
+        return None
+    col = batch.column(name)
+    return [np.asarray(v if v is not None else []) for v in col.to_pylist()]
+
+
+def load_run(path: str | Path) -> RunData:
+    """Read a recording written by `RunRecorder` back into arrays.
+
+    Raises ValueError if the file holds no meshswarm trace. Works on a file whose writer died
+    (no footer), as far as the data reached the disk.
+    """
+    reader = rr.chunk.RrdReader(Path(path))
+    mission_row: dict[str, NDArray[Any]] = {}
+    frame_rows: dict[str, list[NDArray[Any]]] = {}
+    events: list[tuple[float, str, str]] = []
+    for chunk in reader.stream():
+        entity = chunk.entity_path
+        if entity == "/trace/mission":
+            batch = chunk.to_record_batch()
+            for name in batch.schema.names:
+                rows = _column_rows(batch, name)
+                if rows and batch.schema.field(name).metadata.get(b"rerun:kind") == b"data":
+                    mission_row[name] = rows[-1]
+        elif entity == "/trace/frame":
+            batch = chunk.to_record_batch()
+            n_rows = batch.num_rows
+            for name in batch.schema.names:
+                if batch.schema.field(name).metadata.get(b"rerun:kind") != b"data":
+                    continue
+                rows = _column_rows(batch, name)
+                if rows is not None:
+                    frame_rows.setdefault(name, []).extend(rows)
+            # a component absent from a whole chunk (all empty) still has one row per tick
+            for name in (*_FRAME_FLOAT, *_FRAME_INT, *_FRAME_BOOL):
+                if name not in batch.schema.names:
+                    frame_rows.setdefault(name, []).extend([np.zeros(0)] * n_rows)
+        elif entity.startswith("/events") and not chunk.is_static:
+            events.extend(_read_events(chunk))
+    if "time_s" not in frame_rows and not mission_row:
+        raise ValueError(f"{path}: no meshswarm trace (trace/mission, trace/frame) found")
+    mission = _mission_from_row(mission_row)
+    return _assemble(mission, frame_rows, sorted(events, key=lambda e: e[0]))
+
+
+def _read_events(chunk: Any) -> list[tuple[float, str, str]]:
+    batch = chunk.to_record_batch()
+    names = batch.schema.names
+    if TIMELINE not in names or "TextLog:text" not in names:
+        return []
+    t_ns = batch.column(TIMELINE).cast("int64").to_pylist()
+    texts = batch.column("TextLog:text").to_pylist()
+    levels = (
+        batch.column("TextLog:level").to_pylist()
+        if "TextLog:level" in names
+        else [None] * len(texts)
+    )
+    out: list[tuple[float, str, str]] = []
+    for t, text, level in zip(t_ns, texts, levels, strict=True):
+        if t is None or not text:
+            continue
+        out.append((t * 1e-9, str(level[0]) if level else "", str(text[0])))
+    return out
+
+
+def _scalar(row: Mapping[str, NDArray[Any]], name: str, default: float) -> float:
+    v = row.get(name)
+    return float(v[0]) if v is not None and v.size else default
+
+
+def _mission_from_row(row: Mapping[str, NDArray[Any]]) -> MissionGeometry:
+    name = row.get("name")
+    return MissionGeometry(
+        name=str(name[0]) if name is not None and name.size else "",
+        target=np.asarray(row.get("target", np.full(2, np.nan)), dtype=np.float64),
+        arrival_radius_m=_scalar(row, "arrival_radius_m", float("nan")),
+        obstacles=np.asarray(row.get("obstacles", np.zeros(0)), dtype=np.float64).reshape(-1, 3),
+        desired_distance_m=_scalar(row, "desired_distance_m", float("nan")),
+        aircraft_radius_m=_scalar(row, "aircraft_radius_m", float("nan")),
+        ids=np.asarray(row.get("ids", np.zeros(0)), dtype=np.int64),
+    )
+
+
+def _stack(
+    rows: list[NDArray[Any]], order: IntArray, width: int, dtype: type, fill: Any
+) -> NDArray[Any]:
+    """Per-tick rows (possibly ragged) -> (T, width) padded with `fill`."""
+    return np.array([_vec(rows[k], width, dtype, fill) for k in order], dtype=dtype).reshape(
+        len(order), width
+    )
+
+
+def _assemble(
+    mission: MissionGeometry,
+    rows: dict[str, list[NDArray[Any]]],
+    events: list[tuple[float, str, str]],
+) -> RunData:
+    t_rows = rows.get("time_s", [])
+    times = np.array([r[0] if r.size else np.nan for r in t_rows], dtype=np.float64)
+    order = np.argsort(times, kind="stable").astype(np.int64)
+    times = times[order]
+    n_seen = max((r.size // 2 for r in rows.get("positions", [])), default=0)
+    n = mission.ids.size if mission.ids.size else n_seen
+    if not mission.ids.size:
+        mission = MissionGeometry(
+            **{**mission.__dict__, "ids": np.arange(1, n + 1, dtype=np.int64)}
+        )
+
+    def get(name: str) -> list[NDArray[Any]]:
+        r = rows.get(name, [])
+        return r + [np.zeros(0)] * (len(t_rows) - len(r))
+
+    positions = _stack(get("positions"), order, 2 * n, np.float64, np.nan).reshape(-1, n, 2)
+    per_vehicle = {
+        name: _stack(get(name), order, n, np.float64, np.nan)
+        for name in ("speeds", "headings", "u_speed", "u_heading", "solve_ms")
+    }
+    arcs_rows, vis_rows, pred_rows = get("arcs"), get("arc_visible"), get("predicted")
+    n_pred = get("n_pred")
+    arcs = [np.asarray(arcs_rows[k], dtype=np.int64).reshape(-1, 2) for k in order]
+    visible = [_vec(vis_rows[k], arcs[j].shape[0], np.bool_, False) for j, k in enumerate(order)]
+    predicted: list[FloatArray] = []
+    for k in order:
+        n_p = int(n_pred[k][0]) if n_pred[k].size else 0
+        p = np.asarray(pred_rows[k], dtype=np.float64)
+        predicted.append(
+            p.reshape(n, n_p, 2) if n_p and p.size == n * n_p * 2 else np.full((n, 0, 2), np.nan)
+        )
+    return RunData(
+        mission=mission,
+        times=times,
+        positions=positions,
+        speeds=per_vehicle["speeds"],
+        headings=per_vehicle["headings"],
+        u_speed=per_vehicle["u_speed"],
+        u_heading=per_vehicle["u_heading"],
+        solve_ms=per_vehicle["solve_ms"],
+        subswarm=_stack(get("subswarm"), order, n, np.int64, -1),
+        slack_used=_stack(get("slack_used"), order, n, np.bool_, False),
+        fallback=_stack(get("fallback"), order, n, np.bool_, False),
+        d_mean=np.array(
+            [_vec(get("d_mean_m")[k], 1, np.float64, np.nan)[0] for k in order], dtype=np.float64
+        ),
+        arcs=arcs,
+        arc_visible=visible,
+        predicted=predicted,
+        events=events,
+    )

@@ -1,0 +1,428 @@
+"""Scenarios: the mission geometry, the swarm's start and every parameter of one run, from TOML.
+
+A scenario file is read on top of `configs/defaults.toml` (Table 1, the gains and the vehicle
+limits): the defaults' `[params]` and `[vehicle]` first, then the scenario's own tables. Every
+key is checked by `agent.guidance.params.build_dataclass`, and the geometry is checked as a
+whole (counts, radii, target and start clear of the obstacles), so a bad file is refused at load
+with a `ConfigError` naming the file and the key.
+
+Metres, mission frame (ENU: x east, y north); headings in degrees counter-clockwise from east in
+the file, radians in code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import tomllib
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass, coerce_value
+from sitl.model import HEADING, SPEED, STATE_WIDTH, VehicleLimits, X, Y, wrap_angle
+
+FloatArray = NDArray[np.float64]
+Point = tuple[float, float]
+
+# Coverage = n discs of diameter min_separation_m over the disc they must fit in. Random
+# sequential placement jams near 0.55; refusing start discs above 0.4 at load keeps the sampler
+# fast and every seed successful (300 seeds each for n = 2..50 at 0.4).
+_MAX_START_COVERAGE = 0.4
+# The sampler's bounds: candidate draws per vehicle in one attempt, attempts before giving up.
+_DRAWS_PER_VEHICLE = 50
+_RESTARTS = 100
+
+_REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def config_dir() -> Path:
+    """The repository's `configs/` directory (the package is installed editable)."""
+    return _REPO_ROOT / "configs"
+
+
+def default_config_path() -> Path:
+    """The shipped defaults file, `configs/defaults.toml`."""
+    return config_dir() / "defaults.toml"
+
+
+def scenario_dir() -> Path:
+    """The shipped scenarios, `configs/scenarios/`."""
+    return config_dir() / "scenarios"
+
+
+def shipped_scenarios() -> list[Path]:
+    """Every shipped scenario file, sorted by name."""
+    return sorted(scenario_dir().glob("*.toml"))
+
+
+def _check(condition: bool, key: str, message: str) -> None:
+    if not condition:
+        raise ConfigError(f"key '{key}' {message}")
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A circular obstacle (a `[[obstacles]]` table)."""
+
+    center: Point
+    """Centre (x, y) in the mission frame, metres."""
+    radius: float
+    """Radius, metres."""
+
+    def __post_init__(self) -> None:
+        _check(self.radius > 0.0, "radius", f"must be positive, got {self.radius!r}")
+
+
+@dataclass(frozen=True)
+class SwarmSpec:
+    """The swarm and its initial condition (the `[swarm]` table).
+
+    Either `start` with `start_radius_m` (positions drawn at random from the run's seed, so the
+    swarm starts out of formation, as in the paper) or explicit `positions`.
+    """
+
+    n: int
+    """Number of aircraft."""
+    start: Point | None = None
+    """Centre of the disc the random start positions are drawn in."""
+    start_radius_m: float | None = None
+    """Radius of that disc."""
+    positions: tuple[Point, ...] | None = None
+    """Explicit start positions, one per aircraft (instead of `start`)."""
+    min_separation_m: float = 20.0
+    """Smallest distance between any two start positions, random or explicit."""
+    heading_deg: float | None = None
+    """Initial heading of every aircraft, degrees CCW from east; None: each points at the target."""
+    speed_mps: float | None = None
+    """Initial speed of every aircraft; None: the cruise speed of `[params]`."""
+
+    def __post_init__(self) -> None:
+        _check(self.n >= 1, "n", f"must be at least 1, got {self.n}")
+        _check(self.min_separation_m > 0.0, "min_separation_m", "must be positive")
+        if self.positions is None:
+            _check(self.start is not None, "start", "is required unless 'positions' is given")
+            _check(
+                self.start_radius_m is not None,
+                "start_radius_m", "is required with 'start'",
+            )
+            assert self.start_radius_m is not None  # for mypy: checked just above
+            _check(self.start_radius_m > 0.0, "start_radius_m", "must be positive")
+        else:
+            _check(
+                self.start is None and self.start_radius_m is None,
+                "positions", "excludes 'start' and 'start_radius_m'",
+            )
+            _check(
+                len(self.positions) == self.n,
+                "positions", f"has {len(self.positions)} entries but n = {self.n}",
+            )
+        if self.speed_mps is not None:
+            _check(self.speed_mps >= 0.0, "speed_mps", "must not be negative")
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    """How the in-process simulator degrades the links between agents (the `[sim]` table)."""
+
+    comm_range_m: float = math.inf
+    """Agents farther apart than this do not hear each other; inf: unlimited."""
+    latency_s: float = 0.0
+    """Delay of every state message between agents."""
+    loss_probability: float = 0.0
+    """Probability that one state message is lost, in [0, 1]."""
+
+    def __post_init__(self) -> None:
+        _check(self.comm_range_m > 0.0, "comm_range_m", "must be positive")
+        _check(self.latency_s >= 0.0, "latency_s", "must not be negative")
+        _check(0.0 <= self.loss_probability <= 1.0, "loss_probability", "must lie within [0, 1]")
+
+
+@dataclass(frozen=True)
+class GeoOptions:
+    """Where the mission frame sits on Earth, for live runs (the `[geo]` table)."""
+
+    origin: tuple[float, float, float] = (40.8518, 14.2681, 0.0)
+    """Geodetic origin of the mission frame (latitude deg, longitude deg, altitude m)."""
+    altitude_m: float = 20.0
+    """Flight altitude of the mission above the origin."""
+
+    def __post_init__(self) -> None:
+        lat, lon, _ = self.origin
+        _check(-90.0 <= lat <= 90.0, "origin", f"latitude must lie within [-90, 90], got {lat}")
+        _check(
+            -180.0 <= lon <= 180.0, "origin", f"longitude must lie within [-180, 180], got {lon}"
+        )
+        _check(self.altitude_m > 0.0, "altitude_m", "must be positive")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One mission: geometry, swarm, guidance parameters, vehicle limits and run options."""
+
+    name: str
+    """Scenario name; the shipped files use their file stem."""
+    duration_s: float
+    """A run stops here if the swarm has not arrived."""
+    target: Point
+    """Target point P^f (x, y)."""
+    arrival_radius_m: float
+    """The swarm has arrived when its centroid is this close to the target."""
+    swarm: SwarmSpec
+    """Size and initial condition of the swarm."""
+    obstacles: tuple[Obstacle, ...] = ()
+    """Circular obstacles."""
+    params: GuidanceParams = field(default_factory=GuidanceParams)
+    """Guidance parameters (defaults file, then the scenario's `[params]`)."""
+    vehicle: VehicleLimits = field(default_factory=VehicleLimits)
+    """Vehicle model limits (defaults file, then the scenario's `[vehicle]`)."""
+    sim: SimOptions = field(default_factory=SimOptions)
+    """In-process simulator link options."""
+    geo: GeoOptions = field(default_factory=GeoOptions)
+    """Geodetic placement for live runs."""
+
+    def __post_init__(self) -> None:
+        _check(bool(self.name), "name", "must not be empty")
+        _check(self.duration_s > 0.0, "duration_s", "must be positive")
+        _check(self.arrival_radius_m > 0.0, "arrival_radius_m", "must be positive")
+        body = self.params.aircraft_radius_m
+        for i, obstacle in enumerate(self.obstacles):
+            _check(
+                math.dist(self.target, obstacle.center) >= obstacle.radius + body,
+                "target", f"lies inside obstacles[{i}] (grown by the aircraft radius)",
+            )
+        swarm = self.swarm
+        _check(
+            swarm.min_separation_m >= 2.0 * body,
+            "min_separation_m", f"must be at least twice the aircraft radius ({2.0 * body} m)",
+        )
+        if swarm.positions is None:
+            self._check_start_disc()
+        else:
+            self._check_positions(swarm.positions)
+        speed = self.initial_speed_mps
+        _check(
+            self.vehicle.speed_min_mps <= speed <= self.vehicle.speed_max_mps,
+            "speed_mps" if swarm.speed_mps is not None else "cruise_speed_mps",
+            f"= {speed} m/s lies outside the vehicle's speed limits "
+            f"[{self.vehicle.speed_min_mps}, {self.vehicle.speed_max_mps}]",
+        )
+
+    def _check_start_disc(self) -> None:
+        assert self.swarm.start is not None and self.swarm.start_radius_m is not None
+        start, radius = self.swarm.start, self.swarm.start_radius_m
+        body = self.params.aircraft_radius_m
+        for i, obstacle in enumerate(self.obstacles):
+            _check(
+                math.dist(start, obstacle.center) >= radius + obstacle.radius + body,
+                "start",
+                f"and 'start_radius_m' = {radius} m make a disc that overlaps obstacles[{i}]",
+            )
+        half = 0.5 * self.swarm.min_separation_m
+        coverage = self.swarm.n * half**2 / (radius + half) ** 2
+        _check(
+            self.swarm.n == 1 or coverage <= _MAX_START_COVERAGE,
+            "start_radius_m",
+            f"= {radius} m is too small for n = {self.swarm.n} aircraft "
+            f"{self.swarm.min_separation_m} m apart (min_separation_m)",
+        )
+
+    def _check_positions(self, positions: tuple[Point, ...]) -> None:
+        body = self.params.aircraft_radius_m
+        for k, point in enumerate(positions):
+            for i, obstacle in enumerate(self.obstacles):
+                _check(
+                    math.dist(point, obstacle.center) >= obstacle.radius + body,
+                    "positions", f"[{k}] lies inside obstacles[{i}] (grown by the aircraft radius)",
+                )
+        separation = self.swarm.min_separation_m
+        for (a, p), (b, q) in itertools.combinations(enumerate(positions), 2):
+            _check(
+                math.dist(p, q) >= separation,
+                "positions", f"[{a}] and [{b}] are closer than min_separation_m = {separation} m",
+            )
+
+    @property
+    def initial_speed_mps(self) -> float:
+        """The speed every aircraft starts at."""
+        speed = self.swarm.speed_mps
+        return self.params.cruise_speed_mps if speed is None else speed
+
+    @property
+    def obstacle_array(self) -> FloatArray:
+        """(K, 3) obstacles as rows (x, y, radius)."""
+        rows = [(*o.center, o.radius) for o in self.obstacles]
+        return np.array(rows, dtype=np.float64).reshape(len(rows), 3)
+
+    @property
+    def target_array(self) -> FloatArray:
+        """(2,) target point."""
+        return np.array(self.target, dtype=np.float64)
+
+
+def _default_tables(
+    defaults_path: Path | None,
+) -> tuple[Path, Mapping[str, Any], Mapping[str, Any]]:
+    defaults_path = default_config_path() if defaults_path is None else Path(defaults_path)
+    defaults = _read_toml(defaults_path)
+    _refuse_unknown(defaults, {"params", "vehicle"}, str(defaults_path))
+    return (
+        defaults_path,
+        _table(defaults, "params", str(defaults_path)),
+        _table(defaults, "vehicle", str(defaults_path)),
+    )
+
+
+def load_defaults(defaults_path: Path | None = None) -> tuple[GuidanceParams, VehicleLimits]:
+    """The configured defaults (default: the shipped configs/defaults.toml)."""
+    where, base_params, base_vehicle = _default_tables(defaults_path)
+    return (
+        _build(GuidanceParams, base_params, f"{where} [params]"),
+        _build(VehicleLimits, base_vehicle, f"{where} [vehicle]"),
+    )
+
+
+def load_scenario(path: Path, defaults_path: Path | None = None) -> Scenario:
+    """Read a scenario file on top of the defaults file (default: the shipped defaults)."""
+    path = Path(path)
+    # Build the defaults alone first, so a fault in them is blamed on the defaults file.
+    load_defaults(defaults_path)
+    _, base_params, base_vehicle = _default_tables(defaults_path)
+
+    doc = _read_toml(path)
+    where = str(path)
+    header = ("name", "duration_s", "target", "arrival_radius_m")
+    sections = ("swarm", "obstacles", "params", "vehicle", "sim", "geo")
+    _refuse_unknown(doc, {*header, *sections}, where)
+    for key in (*header, "swarm"):
+        if key not in doc:
+            raise ConfigError(f"{where}: missing required key '{key}'")
+    hints = typing.get_type_hints(Scenario)
+    values: dict[str, Any] = {
+        key: coerce_value(hints[key], doc[key], f"{where} key '{key}'") for key in header
+    }
+    obstacles = doc.get("obstacles", [])
+    if not isinstance(obstacles, list):
+        raise ConfigError(f"{where}: 'obstacles' must be an array of tables ([[obstacles]])")
+    values["obstacles"] = tuple(
+        _build(Obstacle, table, f"{where} obstacles[{i}]") for i, table in enumerate(obstacles)
+    )
+    values["swarm"] = _build(SwarmSpec, _table(doc, "swarm", where), f"{where} [swarm]")
+    values["params"] = _build(
+        GuidanceParams, {**base_params, **_table(doc, "params", where)}, f"{where} [params]"
+    )
+    values["vehicle"] = _build(
+        VehicleLimits, {**base_vehicle, **_table(doc, "vehicle", where)}, f"{where} [vehicle]"
+    )
+    sim = dict(_table(doc, "sim", where))
+    # coerce_value refuses non-finite numbers; an infinite range is the default, so drop it.
+    if sim.get("comm_range_m") == math.inf:
+        del sim["comm_range_m"]
+    values["sim"] = _build(SimOptions, sim, f"{where} [sim]")
+    values["geo"] = _build(GeoOptions, _table(doc, "geo", where), f"{where} [geo]")
+    try:
+        return Scenario(**values)
+    except ConfigError as err:
+        raise ConfigError(f"{where}: {err}") from None
+
+
+def initial_states(scenario: Scenario, seed: int) -> FloatArray:
+    """(n, 4) initial fleet states (x, y, V, psi), columns as in `sitl.model`.
+
+    Random start positions are drawn uniformly in the start disc with `np.random.default_rng(seed)`
+    and rejected while closer than `min_separation_m` to one already placed; explicit positions
+    ignore the seed.
+    """
+    swarm = scenario.swarm
+    if swarm.positions is None:
+        positions = _sample_disc(scenario, np.random.default_rng(seed))
+    else:
+        positions = np.array(swarm.positions, dtype=np.float64).reshape(swarm.n, 2)
+    states = np.zeros((swarm.n, STATE_WIDTH), dtype=np.float64)
+    states[:, X] = positions[:, 0]
+    states[:, Y] = positions[:, 1]
+    states[:, SPEED] = scenario.initial_speed_mps
+    if swarm.heading_deg is None:
+        to_target = scenario.target_array - positions
+        states[:, HEADING] = np.arctan2(to_target[:, 1], to_target[:, 0])
+    else:
+        states[:, HEADING] = wrap_angle(math.radians(swarm.heading_deg))
+    return states
+
+
+def _sample_disc(scenario: Scenario, rng: np.random.Generator) -> FloatArray:
+    swarm = scenario.swarm
+    assert swarm.start is not None and swarm.start_radius_m is not None
+    centre = np.array(swarm.start, dtype=np.float64)
+    placed = np.empty((swarm.n, 2), dtype=np.float64)
+    # Early points placed badly can leave no room for the rest, so a stuck draw starts over
+    # rather than trying forever.
+    for _ in range(_RESTARTS):
+        count = 0
+        for _ in range(_DRAWS_PER_VEHICLE * swarm.n):
+            # sqrt of a uniform fraction: uniform over the disc's area, not bunched at the centre.
+            r = swarm.start_radius_m * math.sqrt(rng.random())
+            theta = 2.0 * math.pi * rng.random()
+            candidate = centre + r * np.array((math.cos(theta), math.sin(theta)))
+            gaps = np.hypot(placed[:count, 0] - candidate[0], placed[:count, 1] - candidate[1])
+            if np.all(gaps >= swarm.min_separation_m):
+                placed[count] = candidate
+                count += 1
+                if count == swarm.n:
+                    return placed
+    raise ConfigError(
+        f"scenario '{scenario.name}': could not place n = {swarm.n} aircraft "
+        f"{swarm.min_separation_m} m apart in the start disc in {_RESTARTS} attempts; "
+        f"raise [swarm] 'start_radius_m' or lower 'min_separation_m'"
+    )
+
+
+T = typing.TypeVar("T")
+
+
+def _build(cls: type[T], table: Mapping[str, Any], where: str) -> T:
+    """build_dataclass plus a clear refusal of missing required keys (it would raise TypeError)."""
+    if isinstance(table, Mapping):
+        assert dataclasses.is_dataclass(cls)
+        for spec in dataclasses.fields(cls):
+            required = (
+                spec.default is dataclasses.MISSING
+                and spec.default_factory is dataclasses.MISSING
+            )
+            if required and spec.name not in table:
+                raise ConfigError(f"{where}: missing required key '{spec.name}'")
+    try:
+        return build_dataclass(cls, table, where)
+    except ConfigError:
+        raise
+    except ValueError as err:  # VehicleLimits raises plain ValueError
+        raise ConfigError(f"{where}: {err}") from None
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as file:
+            return tomllib.load(file)
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read: {err.strerror or err}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+
+
+def _refuse_unknown(doc: Mapping[str, Any], allowed: set[str], where: str) -> None:
+    unknown = sorted(set(doc) - allowed)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(repr(k) for k in unknown)}")
+
+
+def _table(doc: Mapping[str, Any], key: str, where: str) -> Mapping[str, Any]:
+    table = doc.get(key, {})
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{where}: '{key}' must be a table ([{key}])")
+    return table
