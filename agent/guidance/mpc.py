@@ -194,7 +194,14 @@ class DaqpBackend:
     ) -> None:
         self._hessian = np.ascontiguousarray(hessian)
         self._binary = binary
-        self._params = params
+        # DAQP counts iterations over the whole branch and bound: give the MIQP room.
+        scale = 100 if bool(binary.any()) else 1
+        self._iter_limit = params.solver_max_iter * scale
+        # Branch and bound stops within 1 % of the optimum: ties between facets that all
+        # hold would otherwise be explored one by one.
+        self._rel_subopt = 1e-2 if bool(binary.any()) else 0.0
+        # A tick must end within its period: past it the fallback command flies (0: no limit).
+        self._time_limit = params.sample_period_s if bool(binary.any()) else 0.0
 
     def solve(
         self,
@@ -218,8 +225,11 @@ class DaqpBackend:
             bupper,
             blower,
             sense,
-            iter_limit=self._params.solver_max_iter,
+            iter_limit=self._iter_limit,
+            rel_subopt=self._rel_subopt,
+            time_limit=self._time_limit,
         )
+        self.last_exitflag = int(exitflag)
         z = np.asarray(z, dtype=np.float64)
         usable = z.shape == (n_var,) and bool(np.all(np.isfinite(z)))
         if exitflag == 1 and usable:
@@ -299,7 +309,7 @@ class TrackingMpc:
         if self._exact_min_speed:
             # Binaries carry no cost; a tiny weight keeps the Hessian positive definite.
             delta = slice(self._col_delta, self._n_var)
-            h[delta, delta] = 1e-6 * np.eye(self._n_var - self._col_delta)
+            h[delta, delta] = 1e-2 * np.eye(self._n_var - self._col_delta)
         return h
 
     def _constant_constraints(self) -> FloatArray:

@@ -1,0 +1,81 @@
+"""Every shipped scenario over 10 seeds in the in-process simulator, against issue 2's bars.
+
+    python benchmarks/bench_scenarios.py [--seeds 10] [--jobs 2] [--out runs/bench]
+
+Bars: 0 UAV and 0 obstacle collisions, every run arrives, d_mean_final_m within 10 % of d_bar,
+and s2_n10 at least 20 times faster than real time (measured on a run of its own, since
+parallel runs share the cores). Writes the per-run summaries to OUT/scenarios.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from gcs.scenario import load_scenario, shipped_scenarios
+from gcs.sim import simulate
+
+
+def fly(job: tuple[Path, int]) -> dict[str, Any]:
+    path, seed = job
+    return simulate(load_scenario(path), seed).summary
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--out", default="runs/bench")
+    args = parser.parse_args()
+    jobs = [(path, seed) for path in shipped_scenarios() for seed in range(args.seeds)]
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        runs = list(pool.map(fly, jobs))
+    print(
+        f"{'scenario':8s} {'runs':>4s} {'arrived':>7s} {'coll uav':>8s} {'coll obs':>8s} "
+        f"{'min sep':>7s} {'min clr':>7s} {'d_mean min':>10s} {'max':>6s} {'t_target':>8s} "
+        f"{'slack':>6s} {'fallbk':>6s}"
+    )
+    failures = []
+    for path in shipped_scenarios():
+        name = path.stem
+        rows = [r for r in runs if r["scenario"] == name]
+        d_bar = load_scenario(path).params.desired_distance_m
+        d_means = [r["d_mean_final_m"] for r in rows]
+        arrived = sum(r["arrived"] for r in rows)
+        c_uav = sum(r["collisions_uav"] for r in rows)
+        c_obs = sum(r["collisions_obstacle"] for r in rows)
+        clearances = [
+            r["min_obstacle_clearance_m"] for r in rows if r["min_obstacle_clearance_m"] is not None
+        ]
+        t_target = [r["time_to_target_s"] for r in rows if r["time_to_target_s"] is not None]
+        print(
+            f"{name:8s} {len(rows):4d} {arrived:7d} {c_uav:8d} {c_obs:8d} "
+            f"{min(r['min_separation_m'] for r in rows):7.1f} "
+            f"{min(clearances) if clearances else float('nan'):7.1f} "
+            f"{min(d_means):10.1f} {max(d_means):6.1f} "
+            f"{max(t_target) if t_target else float('nan'):8.0f} "
+            f"{sum(r['qp_slack_ticks'] for r in rows):6d} "
+            f"{sum(r['fallback_ticks'] for r in rows):6d}"
+        )
+        if arrived < len(rows) or c_uav or c_obs:
+            failures.append(f"{name}: arrival or collision bar")
+        if any(abs(d - d_bar) > 0.1 * d_bar for d in d_means):
+            failures.append(f"{name}: d_mean_final_m outside 10 % of {d_bar}")
+    speed_run = simulate(
+        load_scenario(next(p for p in shipped_scenarios() if p.stem == "s2_n10")), 0
+    )
+    factor = speed_run.summary["sim_time_s"] / speed_run.summary["wall_time_s"]
+    print(f"s2_n10 seed 0 alone: {factor:.1f} x real time (bar: >= 20)")
+    if factor < 20.0:
+        failures.append("s2_n10 real-time factor below 20")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scenarios.json").write_text(json.dumps(runs, indent=2) + "\n")
+    print("all bars met" if not failures else "bars missed: " + "; ".join(failures))
+
+
+if __name__ == "__main__":
+    main()

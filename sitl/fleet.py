@@ -1,0 +1,325 @@
+"""N simulated vehicles in one process: the fleet core (pure, simulated time) and its UDP loop.
+
+`FleetCore` owns the vehicles, the fleet arrays and one MAVLink codec per vehicle; it turns
+datagrams into replies and advances physics and telemetry by one tick, with time passed in.
+`FleetServer` is the thin shell: one UDP socket per vehicle, a selector, the wall clock scaled by
+the speedup. Every per-vehicle call is isolated: an exception is logged and counted against that
+vehicle, and the others fly on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import selectors
+import socket
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent import frames
+from sitl import dynamics
+from sitl.mav import MavCodec, Message, SigningConfig
+from sitl.model import HEADING
+from sitl.vehicle import CommandRow, Outbox, Vehicle
+
+log = logging.getLogger(__name__)
+
+Address = tuple[str, int]
+_IDLE_ROW: CommandRow = (0.0, 0.0, 0.0, math.nan, 0.0, math.nan, 0.0, False)
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """Where one vehicle starts: its system id, home, and initial yaw (mission convention)."""
+
+    system_id: int
+    home: frames.GeoPoint
+    yaw: float = math.pi / 2.0  # facing north
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """Everything `sitl-fleet` needs, already validated."""
+
+    vehicles: tuple[VehicleSpec, ...]
+    host: str = "127.0.0.1"
+    base_port: int = 5760
+    """Vehicle k listens on base_port + 10 * (k - 1); 0 = an ephemeral port per vehicle."""
+    outs: tuple[Address, ...] = ()
+    """Addresses that get every vehicle's telemetry unasked (a GCS listening on 14550)."""
+    speedup: float = 1.0
+    physics_hz: float = 50.0
+    ready_after_s: float = 0.0
+    signing: SigningConfig | None = None
+    client_timeout_s: float = 30.0
+    """Wall seconds of silence after which a client stops getting telemetry."""
+    max_clients: int = 16
+
+    def __post_init__(self) -> None:
+        if not self.vehicles:
+            raise ValueError("a fleet needs at least one vehicle")
+        ids = [v.system_id for v in self.vehicles]
+        if len(set(ids)) != len(ids):
+            raise ValueError("vehicle system ids must be unique")
+        if not (math.isfinite(self.speedup) and 0.0 < self.speedup <= 1000.0):
+            raise ValueError("speedup must be in (0, 1000]")
+        if not (math.isfinite(self.physics_hz) and 1.0 <= self.physics_hz <= 1000.0):
+            raise ValueError("physics_hz must be in [1, 1000]")
+        if not 0 <= self.base_port <= 65535 - 10 * (len(self.vehicles) - 1):
+            raise ValueError("base port leaves no room for every vehicle's port")
+
+    def port_of(self, index: int) -> int:
+        return 0 if self.base_port == 0 else self.base_port + 10 * index
+
+
+@dataclass
+class Packets:
+    """Encoded replies of one vehicle: to the sender of the message handled, and to all."""
+
+    to_sender: list[bytes] = field(default_factory=list)
+    to_all: list[bytes] = field(default_factory=list)
+
+
+class FleetCore:
+    """The vehicles, their arrays and codecs; time is always passed in (simulated seconds)."""
+
+    def __init__(self, config: FleetConfig, wall_clock: Callable[[], float] = time.time) -> None:
+        self.config = config
+        self.vehicles = [
+            Vehicle(spec.system_id, spec.home, ready_after_s=config.ready_after_s)
+            for spec in config.vehicles
+        ]
+        self.codecs = [
+            MavCodec(spec.system_id, 1, config.signing, wall_clock) for spec in config.vehicles
+        ]
+        n = len(self.vehicles)
+        self.state = dynamics.FleetState.zeros(n)
+        self.state.yaw[:] = [spec.yaw for spec in config.vehicles]
+        self.state.horizontal[:, HEADING] = self.state.yaw
+        self.model = dynamics.FleetModel(
+            [v.params.limits() for v in self.vehicles], [v.params.gains() for v in self.vehicles]
+        )
+        self._param_versions = [v.params_version for v in self.vehicles]
+        self.dt = 1.0 / config.physics_hz
+        self.now_s = 0.0
+        self.ticks = 0
+        self.faults: Counter[int] = Counter()
+        """Exceptions caught per vehicle index."""
+        self.link_counters: list[Counter[str]] = [Counter() for _ in self.vehicles]
+
+    def snapshot(self, index: int) -> dynamics.Snapshot:
+        return dynamics.snapshot(self.state, index)
+
+    def _fault(self, index: int, what: str) -> None:
+        self.faults[index] += 1
+        log.exception("vehicle %d: %s failed", self.vehicles[index].system_id, what)
+
+    def receive(self, index: int, datagram: bytes) -> tuple[Packets, bool]:
+        """Handle one datagram for vehicle `index`; returns its replies and whether it held
+        at least one valid MAVLink message (so its sender counts as a client)."""
+        packets = Packets()
+        counters = self.link_counters[index]
+        codec = self.codecs[index]
+        result = codec.decode(datagram)
+        counters["bad_packets"] += result.bad
+        counters["unsigned_rejected"] += result.unsigned_rejected
+        counters["unknown_messages"] += result.unknown
+        vehicle = self.vehicles[index]
+        for msg in result.messages:
+            counters["messages"] += 1
+            try:
+                out: Outbox = vehicle.handle(msg, self.snapshot(index), self.now_s)
+                packets.to_sender.extend(codec.encode(m) for m in out.to_sender)
+                packets.to_all.extend(codec.encode(m) for m in out.to_all)
+            except Exception:
+                self._fault(index, "message handling")
+        self._refresh_model(index)
+        return packets, bool(result.messages)
+
+    def _refresh_model(self, index: int) -> None:
+        vehicle = self.vehicles[index]
+        if vehicle.params_version != self._param_versions[index]:
+            self._param_versions[index] = vehicle.params_version
+            self.model.set_vehicle(index, vehicle.params.limits(), vehicle.params.gains())
+
+    def tick(self) -> list[list[bytes]]:
+        """Advance by one physics period; returns each vehicle's telemetry to broadcast."""
+        rows: list[CommandRow] = []
+        for i, vehicle in enumerate(self.vehicles):
+            try:
+                rows.append(vehicle.control(self.snapshot(i), self.now_s))
+            except Exception:
+                self._fault(i, "control")
+                rows.append(_IDLE_ROW)
+        cols = list(zip(*rows, strict=True))
+        cmd = dynamics.FleetCommands(
+            vel_east=np.asarray(cols[0], dtype=np.float64),
+            vel_north=np.asarray(cols[1], dtype=np.float64),
+            course_rate_ff=np.asarray(cols[2], dtype=np.float64),
+            alt_target=np.asarray(cols[3], dtype=np.float64),
+            climb_rate=np.asarray(cols[4], dtype=np.float64),
+            yaw_target=np.asarray(cols[5], dtype=np.float64),
+            yaw_rate=np.asarray(cols[6], dtype=np.float64),
+            motors_on=np.asarray(cols[7], dtype=np.bool_),
+        )
+        self.state = self._contain(dynamics.step(self.state, cmd, self.model, self.dt))
+        self.ticks += 1
+        self.now_s = self.ticks * self.dt
+        out: list[list[bytes]] = []
+        for i, vehicle in enumerate(self.vehicles):
+            try:
+                msgs: list[Message] = vehicle.telemetry(self.snapshot(i), self.now_s)
+                out.append([self.codecs[i].encode(m) for m in msgs])
+            except Exception:
+                self._fault(i, "telemetry")
+                out.append([])
+        return out
+
+    def _contain(self, new: dynamics.FleetState) -> dynamics.FleetState:
+        """Put any vehicle whose state stopped being finite back on the ground at home, so one
+        broken vehicle cannot poison the shared arrays (it is counted as a fault)."""
+        rows = np.column_stack(
+            (new.horizontal, new.alt, new.climb, new.yaw, new.yaw_rate, new.accel)
+        )
+        bad = ~np.isfinite(rows).all(axis=1)
+        for i in np.flatnonzero(bad):
+            self.faults[int(i)] += 1
+            log.error("vehicle %d: non-finite state, reset", self.vehicles[i].system_id)
+            new.horizontal[i] = (0.0, 0.0, 0.0, math.pi / 2.0)
+            new.alt[i] = new.climb[i] = new.yaw_rate[i] = 0.0
+            new.yaw[i] = math.pi / 2.0
+            new.accel[i] = 0.0
+        return new
+
+
+class FleetServer:
+    """The UDP shell around a FleetCore: sockets, clients, and the (sped-up) wall clock."""
+
+    def __init__(
+        self,
+        core: FleetCore,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.core = core
+        self.clock = clock
+        self.sockets: list[socket.socket] = []
+        self.clients: list[dict[Address, float]] = [{} for _ in core.vehicles]
+        self.overruns = 0
+        """Times the loop fell so far behind that simulated time was let slip."""
+        self.send_errors = 0
+        self._selector = selectors.DefaultSelector()
+        self._stop = False
+
+    @property
+    def addresses(self) -> list[Address]:
+        return [s.getsockname()[:2] for s in self.sockets]
+
+    def open(self) -> None:
+        """Bind one socket per vehicle; raises OSError naming the port if one is taken."""
+        cfg = self.core.config
+        try:
+            for i in range(len(self.core.vehicles)):
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                try:
+                    sock.bind((cfg.host, cfg.port_of(i)))
+                except OSError as exc:
+                    sock.close()
+                    raise OSError(
+                        exc.errno, f"cannot bind udp:{cfg.host}:{cfg.port_of(i)}: {exc.strerror}"
+                    ) from exc
+                sock.setblocking(False)
+                # Room for bursts (a GCS's parameter writes, a fuzzer); the kernel may cap it.
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+                self.sockets.append(sock)
+                self._selector.register(sock, selectors.EVENT_READ, i)
+        except OSError:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        for sock in self.sockets:
+            with contextlib.suppress(KeyError, ValueError):
+                self._selector.unregister(sock)
+            sock.close()
+        self.sockets = []
+        self._selector.close()
+
+    def stop(self) -> None:
+        """Ask `run` to return at its next wake-up (safe from a signal handler)."""
+        self._stop = True
+
+    def _send(self, index: int, data: bytes, addresses: list[Address]) -> None:
+        sock = self.sockets[index]
+        for addr in addresses:
+            try:
+                sock.sendto(data, addr)
+            except OSError:  # a vanished peer or a full buffer must not stop the fleet
+                self.send_errors += 1
+
+    def _destinations(self, index: int, wall: float) -> list[Address]:
+        clients = self.clients[index]
+        timeout = self.core.config.client_timeout_s
+        for addr in [a for a, seen in clients.items() if wall - seen > timeout]:
+            del clients[addr]
+        return list(clients) + [a for a in self.core.config.outs if a not in clients]
+
+    def _drain(self, index: int, wall: float) -> None:
+        sock = self.sockets[index]
+        for _ in range(256):  # bounded, so one flooded vehicle cannot starve the others
+            try:
+                data, addr = sock.recvfrom(4096)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ICMP port unreachable reported on a later recv
+                self.send_errors += 1
+                continue
+            addr = (addr[0], addr[1])
+            packets, valid = self.core.receive(index, data)
+            if valid:
+                clients = self.clients[index]
+                if addr not in clients and len(clients) >= self.core.config.max_clients:
+                    del clients[min(clients, key=lambda a: clients[a])]
+                clients[addr] = wall
+            for pkt in packets.to_sender:
+                self._send(index, pkt, [addr])
+            if packets.to_all:
+                dests = self._destinations(index, wall)
+                if addr not in dests:
+                    dests.append(addr)
+                for pkt in packets.to_all:
+                    self._send(index, pkt, dests)
+
+    def run(self, max_catchup_ticks: int = 10) -> None:
+        """Serve until `stop()`; simulated time runs `speedup` times the wall clock."""
+        core = self.core
+        speedup = core.config.speedup
+        wall0 = self.clock() - core.now_s / speedup
+        self._stop = False
+        while not self._stop:
+            wall = self.clock()
+            sim_target = (wall - wall0) * speedup
+            done = 0
+            while core.now_s + core.dt <= sim_target and done < max_catchup_ticks:
+                self._broadcast(core.tick(), wall)
+                done += 1
+            if core.now_s + core.dt <= sim_target:
+                # Too far behind: let simulated time slip instead of spiralling.
+                self.overruns += 1
+                wall0 = wall - core.now_s / speedup
+            next_wall = wall0 + (core.now_s + core.dt) / speedup
+            timeout = min(max(next_wall - self.clock(), 0.0), 0.05)
+            for key, _ in self._selector.select(timeout):
+                self._drain(int(key.data), self.clock())
+
+    def _broadcast(self, per_vehicle: list[list[bytes]], wall: float) -> None:
+        for index, packets in enumerate(per_vehicle):
+            if not packets:
+                continue
+            dests = self._destinations(index, wall)
+            for pkt in packets:
+                self._send(index, pkt, dests)

@@ -1,0 +1,815 @@
+"""One simulated multicopter autopilot: flight modes, arming, setpoints, parameters, streams.
+
+Pure: decoded MAVLink messages and the vehicle's kinematic snapshot go in with the simulated time;
+replies and one tick's closed-loop command come out. No sockets, no clocks (see `sitl.fleet`).
+It behaves like ArduPilot Copter where a ground station can tell: Copter's custom-mode numbers,
+COMMAND_ACK result codes, GUIDED's 3 s velocity timeout (GUID_TIMEOUT), LAND disarming on
+touch-down, auto-disarm on the ground after DISARM_DELAY, and a pre-arm/EKF wait (`ready_after_s`)
+that refuses arming and position modes with MAV_RESULT_FAILED.
+
+Simplifications: roll and pitch are only the tilt that makes the horizontal acceleration;
+STABILIZE and ALT_HOLD in the air hold position (no pilot sticks); LOITER, POSHOLD and BRAKE hold
+position; message rates are per vehicle, not per link.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections import Counter
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+from agent import frames
+from sitl import telemetry
+from sitl.dynamics import Snapshot
+from sitl.mav import Message, dialect
+from sitl.params import ParamError, ParamStore
+
+
+class Mode(IntEnum):
+    """ArduPilot Copter custom-mode numbers of the modes this vehicle flies."""
+
+    STABILIZE = 0
+    ALT_HOLD = 2
+    GUIDED = 4
+    LOITER = 5
+    RTL = 6
+    LAND = 9
+    POSHOLD = 16
+    BRAKE = 17
+
+
+NEEDS_POSITION = frozenset({Mode.GUIDED, Mode.LOITER, Mode.RTL, Mode.POSHOLD, Mode.BRAKE})
+ARMABLE = frozenset({Mode.STABILIZE, Mode.ALT_HOLD, Mode.GUIDED, Mode.LOITER, Mode.POSHOLD})
+USER_TAKEOFF = frozenset({Mode.GUIDED, Mode.LOITER, Mode.ALT_HOLD, Mode.POSHOLD})
+GUIDED_LIKE = frozenset({Mode.GUIDED, Mode.LOITER, Mode.RTL, Mode.POSHOLD, Mode.BRAKE})
+
+FORCE_DISARM_MAGIC = 21196.0  # COMPONENT_ARM_DISARM param2 that forces a disarm in flight
+ACCEPTED = dialect.MAV_RESULT_ACCEPTED
+DENIED = dialect.MAV_RESULT_DENIED
+UNSUPPORTED = dialect.MAV_RESULT_UNSUPPORTED
+FAILED = dialect.MAV_RESULT_FAILED
+
+# Sanity bounds on setpoints; beyond them a setpoint is refused as absurd.
+MAX_SETPOINT_SPEED_MPS = 100.0
+MAX_SETPOINT_RANGE_M = 100_000.0
+MAX_SETPOINT_ALT_M = 10_000.0
+MIN_SETPOINT_ALT_M = -1_000.0
+MAX_SETPOINT_YAW_RATE_RPS = 20.0
+MAX_TAKEOFF_ALT_M = 1_000.0
+MAX_INTERVAL_US = 2**31 - 1  # MESSAGE_INTERVAL's int32 field
+
+POSITION_TAU_S = 1.0  # position loop: commanded speed = distance / tau, capped
+LAND_FAST_ABOVE_M = 10.0  # above it LAND descends at WPNAV_SPEED_DN, below at LAND_SPEED
+CLIMB_HOLD_EPS_MPS = 1e-3  # a commanded climb rate this small means "hold altitude"
+STREAM_PERIOD_MAX_S = 1.0  # setpoints closer than this in time are a stream (see _guided)
+
+_LOCAL_FRAMES = frozenset(
+    {
+        dialect.MAV_FRAME_LOCAL_NED,
+        dialect.MAV_FRAME_LOCAL_OFFSET_NED,
+        dialect.MAV_FRAME_BODY_NED,
+        dialect.MAV_FRAME_BODY_OFFSET_NED,
+    }
+)
+_BODY_FRAMES = frozenset({dialect.MAV_FRAME_BODY_NED, dialect.MAV_FRAME_BODY_OFFSET_NED})
+_GLOBAL_AMSL_FRAMES = frozenset({dialect.MAV_FRAME_GLOBAL, dialect.MAV_FRAME_GLOBAL_INT})
+_GLOBAL_REL_FRAMES = frozenset(
+    {dialect.MAV_FRAME_GLOBAL_RELATIVE_ALT, dialect.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
+)
+
+# MAVLink FTP (FILE_TRANSFER_PROTOCOL payload) opcodes and errors used to refuse it.
+_FTP_HEADER = struct.Struct("<HBBBBBBI")
+_FTP_ACK, _FTP_NAK = 128, 129
+_FTP_TERMINATE, _FTP_RESET = 1, 2
+_FTP_ERR_UNKNOWN_COMMAND, _FTP_ERR_FILE_NOT_FOUND = 7, 10
+_FTP_FILE_OPS = frozenset({3, 4, 5, 6, 7})  # list, open ro, read, create, write
+
+
+CommandRow = tuple[float, float, float, float, float, float, float, bool]
+"""One tick's command: vel east, vel north, course-rate ff, alt target, climb rate,
+yaw target, yaw rate (mission convention; NaN target = none), motors on."""
+
+_NAN = math.nan
+
+
+@dataclass
+class Setpoint:
+    """The latest accepted GUIDED target, converted to the mission convention about home."""
+
+    position: tuple[float, float, float] | None
+    velocity: tuple[float, float, float] | None
+    yaw: float | None
+    yaw_rate: float | None
+    received_s: float
+    echo: telemetry.TargetEcho
+    period_s: float = 0.0
+    """Time since the previous setpoint when they form a stream (<= 1 s apart), else 0."""
+    course_rate: float = 0.0
+    """Turn rate of the horizontal velocity setpoint over the stream (rad/s, CCW)."""
+
+
+@dataclass
+class Outbox:
+    """Replies to one message: to its sender only, or to every client."""
+
+    to_sender: list[Message] = field(default_factory=list)
+    to_all: list[Message] = field(default_factory=list)
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _statustext(severity: int, text: str) -> Message:
+    return dialect.MAVLink_statustext_message(severity, text[:50].encode("ascii", "replace"))
+
+
+class Vehicle:
+    """The autopilot of one simulated vehicle (system id, component 1)."""
+
+    def __init__(
+        self,
+        system_id: int,
+        home: frames.GeoPoint,
+        ready_after_s: float = 0.0,
+        params: ParamStore | None = None,
+    ) -> None:
+        if not 1 <= system_id <= 250:
+            raise ValueError(f"system id {system_id} is outside 1..250")
+        if not (math.isfinite(ready_after_s) and ready_after_s >= 0.0):
+            raise ValueError("ready_after_s must be a non-negative number")
+        self.system_id = system_id
+        self.home = home
+        self.ready_after_s = ready_after_s
+        self.params = params if params is not None else ParamStore(system_id)
+        self.params_version = 0
+        """Bumped on every accepted PARAM_SET, so the fleet re-reads limits and gains."""
+        self.counters: Counter[str] = Counter()
+        self.mode = Mode.STABILIZE
+        self.armed = False
+        self.setpoint: Setpoint | None = None
+        self._takeoff_alt: float | None = None
+        self._alt_hold: float | None = None
+        self._rtl_alt = 0.0
+        self._rtl_phase = "climb"
+        self._landed_since: float | None = None
+        self._intervals: dict[int, float | None] = {
+            mid: 1.0 / hz for mid, hz in telemetry.DEFAULT_RATES_HZ.items()
+        }
+        self._next_due: dict[int, float] = dict.fromkeys(self._intervals, 0.0)
+        self._pending: list[Message] = []  # unsolicited messages for every client
+
+    # --- status --------------------------------------------------------------------------
+
+    def ready(self, now_s: float) -> bool:
+        return now_s >= self.ready_after_s
+
+    def landed_state(self, snap: Snapshot) -> int:
+        if not self.armed or (snap.on_ground and self._takeoff_alt is None):
+            return int(dialect.MAV_LANDED_STATE_ON_GROUND)
+        if self._takeoff_alt is not None:
+            return int(dialect.MAV_LANDED_STATE_TAKEOFF)
+        if self.mode == Mode.LAND or (self.mode == Mode.RTL and self._rtl_phase == "land"):
+            return int(dialect.MAV_LANDED_STATE_LANDING)
+        return int(dialect.MAV_LANDED_STATE_IN_AIR)
+
+    def status(self, snap: Snapshot, now_s: float) -> telemetry.VehicleStatus:
+        return telemetry.VehicleStatus(
+            system_id=self.system_id,
+            home=self.home,
+            custom_mode=int(self.mode),
+            guided_like=self.mode in GUIDED_LIKE,
+            armed=self.armed,
+            ready=self.ready(now_s),
+            landed_state=self.landed_state(snap),
+            target=self.setpoint.echo if self.setpoint is not None else None,
+        )
+
+    def _say(self, severity: int, text: str) -> None:
+        self._pending.append(_statustext(severity, text))
+
+    # --- telemetry -----------------------------------------------------------------------
+
+    def telemetry(self, snap: Snapshot, now_s: float) -> list[Message]:
+        """Messages due at now_s (streams), plus any pending unsolicited ones."""
+        out, self._pending = self._pending, []
+        status: telemetry.VehicleStatus | None = None
+        for mid, interval in self._intervals.items():
+            if interval is None or now_s < self._next_due[mid]:
+                continue
+            due = self._next_due[mid] + interval
+            self._next_due[mid] = due if due > now_s else now_s + interval
+            status = status or self.status(snap, now_s)
+            msg = telemetry.BUILDERS[mid](status, snap, now_s)
+            if msg is not None:
+                out.append(msg)
+        return out
+
+    def _set_interval(self, msg_id: int, interval_s: float | None, now_s: float) -> None:
+        self._intervals[msg_id] = interval_s
+        self._next_due[msg_id] = now_s
+
+    # --- control -------------------------------------------------------------------------
+
+    def control(self, snap: Snapshot, now_s: float) -> CommandRow:
+        """Advance the mode logic to now_s and return this tick's closed-loop command."""
+        if not self.armed:
+            return (0.0, 0.0, 0.0, _NAN, 0.0, _NAN, 0.0, False)
+        if self._auto_disarm(snap, now_s):
+            return (0.0, 0.0, 0.0, _NAN, 0.0, _NAN, 0.0, False)
+        if self._takeoff_alt is not None and snap.alt >= self._takeoff_alt - 0.1:
+            self._alt_hold, self._takeoff_alt = self._takeoff_alt, None
+        if self.mode == Mode.GUIDED:
+            return self._guided(snap, now_s)
+        if self.mode == Mode.RTL:
+            return self._rtl(snap)
+        if self.mode == Mode.LAND:
+            return self._land(snap)
+        return self._hold(snap)
+
+    def _auto_disarm(self, snap: Snapshot, now_s: float) -> bool:
+        landing = self.mode == Mode.LAND or (self.mode == Mode.RTL and self._rtl_phase == "land")
+        if not snap.on_ground or self._takeoff_alt is not None:
+            self._landed_since = None
+            return False
+        if landing:
+            self._disarm("Land complete: disarmed")
+            return True
+        if self._landed_since is None:
+            self._landed_since = now_s
+        delay = self.params["DISARM_DELAY"]
+        if delay > 0.0 and now_s - self._landed_since >= delay:
+            self._disarm("Auto disarmed on the ground")
+            return True
+        return False
+
+    def _vertical_hold(self, snap: Snapshot) -> float:
+        if self._takeoff_alt is not None:
+            return self._takeoff_alt
+        if self._alt_hold is None:
+            self._alt_hold = snap.alt
+        return self._alt_hold
+
+    def _hold(self, snap: Snapshot) -> CommandRow:
+        return (0.0, 0.0, 0.0, self._vertical_hold(snap), 0.0, _NAN, 0.0, True)
+
+    def _towards(self, snap: Snapshot, east: float, north: float) -> tuple[float, float, float]:
+        """Velocity to fly to a point: distance / tau, capped at WPNAV_SPEED."""
+        de, dn = east - snap.east, north - snap.north
+        dist = math.hypot(de, dn)
+        if dist < 0.05:
+            return 0.0, 0.0, dist
+        speed = min(self.params["WPNAV_SPEED"] / 100.0, dist / POSITION_TAU_S)
+        return de / dist * speed, dn / dist * speed, dist
+
+    def _guided(self, snap: Snapshot, now_s: float) -> CommandRow:
+        sp = self.setpoint
+        if (
+            sp is not None
+            and sp.position is None
+            and now_s - sp.received_s > self.params["GUID_TIMEOUT"]
+        ):
+            # ArduPilot's GUIDED timeout: stop and hold when velocity setpoints stop coming.
+            self.setpoint = None
+            self._alt_hold = None
+            self.counters["guided_timeouts"] += 1
+            sp = None
+        if sp is None:
+            return self._hold(snap)
+        ve = vn = ff = 0.0
+        alt_t, climb = _NAN, 0.0
+        if sp.position is not None:
+            ve, vn, _ = self._towards(snap, sp.position[0], sp.position[1])
+            if sp.velocity is not None:
+                ve, vn = ve + sp.velocity[0], vn + sp.velocity[1]
+            alt_t = sp.position[2]
+        elif sp.velocity is not None:
+            ve, vn, up = sp.velocity
+            age = now_s - sp.received_s
+            if sp.course_rate != 0.0 and age < sp.period_s:
+                # A stream of setpoints that turns: predict its course until the next one is
+                # due, and feed its turn rate forward, so the course does not lag behind it.
+                ff = sp.course_rate
+                c, s_ = math.cos(ff * age), math.sin(ff * age)
+                ve, vn = c * ve - s_ * vn, s_ * ve + c * vn
+            if abs(up) > CLIMB_HOLD_EPS_MPS:
+                climb, self._alt_hold = up, None
+            else:
+                alt_t = self._vertical_hold(snap)
+        if self._takeoff_alt is not None:  # finish the takeoff climb before vertical setpoints
+            alt_t, climb = self._takeoff_alt, 0.0
+        yaw_t = sp.yaw if sp.yaw is not None else _NAN
+        yaw_rate = sp.yaw_rate if sp.yaw is None and sp.yaw_rate is not None else 0.0
+        return (ve, vn, ff, alt_t, climb, yaw_t, yaw_rate, True)
+
+    def _rtl(self, snap: Snapshot) -> CommandRow:
+        if self._rtl_phase == "climb":
+            if snap.alt >= self._rtl_alt - 0.2:
+                self._rtl_phase = "return"
+            else:
+                return (0.0, 0.0, 0.0, self._rtl_alt, 0.0, _NAN, 0.0, True)
+        if self._rtl_phase == "return":
+            ve, vn, dist = self._towards(snap, 0.0, 0.0)
+            if dist < 0.5 and snap.speed < 0.3:
+                self._rtl_phase = "land"
+            else:
+                return (ve, vn, 0.0, self._rtl_alt, 0.0, _NAN, 0.0, True)
+        ve, vn, _ = self._towards(snap, 0.0, 0.0)
+        return (ve, vn, 0.0, _NAN, -self._descent_rate(snap), _NAN, 0.0, True)
+
+    def _descent_rate(self, snap: Snapshot) -> float:
+        if snap.alt > LAND_FAST_ABOVE_M:
+            return self.params["WPNAV_SPEED_DN"] / 100.0
+        return self.params["LAND_SPEED"] / 100.0
+
+    def _land(self, snap: Snapshot) -> CommandRow:
+        return (0.0, 0.0, 0.0, _NAN, -self._descent_rate(snap), _NAN, 0.0, True)
+
+    # --- mode and arming -----------------------------------------------------------------
+
+    def set_mode(self, custom_mode: int, snap: Snapshot, now_s: float) -> bool:
+        """Switch flight mode as ArduPilot would; False (and a STATUSTEXT) if refused."""
+        try:
+            mode = Mode(custom_mode)
+        except ValueError:
+            self.counters["unknown_mode"] += 1
+            self._say(dialect.MAV_SEVERITY_WARNING, f"Unknown flight mode {custom_mode}")
+            return False
+        if mode in NEEDS_POSITION and not self.ready(now_s):
+            self._say(dialect.MAV_SEVERITY_WARNING, f"Mode change to {mode.name} failed: no EKF")
+            return False
+        if mode == self.mode:
+            return True
+        self.mode = mode
+        self.setpoint = None
+        self._takeoff_alt = None
+        self._alt_hold = None
+        if mode == Mode.RTL:
+            self._rtl_alt = max(self.params["RTL_ALT"] / 100.0, snap.alt)
+            self._rtl_phase = "land" if snap.on_ground else "climb"
+        return True
+
+    def _arm(self, now_s: float) -> int:
+        if self.armed:
+            return int(ACCEPTED)
+        if not self.ready(now_s):
+            self._say(dialect.MAV_SEVERITY_CRITICAL, "PreArm: EKF not ready, waiting for position")
+            return int(FAILED)
+        if self.mode not in ARMABLE:
+            self._say(dialect.MAV_SEVERITY_CRITICAL, f"Arm: Mode {self.mode.name} not armable")
+            return int(FAILED)
+        self.armed = True
+        self._landed_since = now_s
+        self._alt_hold = None
+        return int(ACCEPTED)
+
+    def _disarm(self, reason: str) -> None:
+        self.armed = False
+        self.setpoint = None
+        self._takeoff_alt = None
+        self._alt_hold = None
+        self._landed_since = None
+        self._say(dialect.MAV_SEVERITY_INFO, reason)
+
+    # --- incoming messages ---------------------------------------------------------------
+
+    def is_for_me(self, msg: Message) -> bool:
+        target = getattr(msg, "target_system", 0)
+        component = getattr(msg, "target_component", 0)
+        return target in (0, self.system_id) and component in (0, 1)
+
+    def handle(self, msg: Message, snap: Snapshot, now_s: float) -> Outbox:
+        """React to one decoded message; unknown or malformed input is counted, never raised."""
+        out = Outbox()
+        kind = msg.get_type()
+        if msg.get_srcSystem() == self.system_id and msg.get_srcComponent() == 1:
+            self.counters["own_echo"] += 1
+            return out
+        if not self.is_for_me(msg):
+            self.counters["other_target"] += 1
+            return out
+        handler = _HANDLERS.get(kind)
+        if handler is None:
+            if kind != "HEARTBEAT":
+                self.counters["ignored_" + kind] += 1
+            return out
+        handler(self, msg, snap, now_s, out)
+        out.to_all.extend(self._pending)
+        self._pending = []
+        return out
+
+    def _ack(self, msg: Message, command: int, result: int, out: Outbox) -> None:
+        out.to_sender.append(
+            dialect.MAVLink_command_ack_message(
+                command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            )
+        )
+        if result != ACCEPTED:
+            self.counters[f"command_{command}_result_{result}"] += 1
+
+    def _on_command_long(self, msg: Message, snap: Snapshot, now_s: float, out: Outbox) -> None:
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        # COMMAND_LONG altitudes (takeoff) are relative to home, as ArduPilot takes them.
+        frame = dialect.MAV_FRAME_GLOBAL_RELATIVE_ALT
+        result = self._command(msg.command, p, frame, snap, now_s, out)
+        self._ack(msg, msg.command, result, out)
+
+    def _on_command_int(self, msg: Message, snap: Snapshot, now_s: float, out: Outbox) -> None:
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x * 1e-7, msg.y * 1e-7, msg.z)
+        result = self._command(msg.command, p, msg.frame, snap, now_s, out)
+        self._ack(msg, msg.command, result, out)
+
+    def _command(
+        self,
+        command: int,
+        p: tuple[float, ...],
+        frame: int,
+        snap: Snapshot,
+        now_s: float,
+        out: Outbox,
+    ) -> int:
+        c = dialect
+        if command == c.MAV_CMD_COMPONENT_ARM_DISARM:
+            if not _finite(p[0], p[1]):
+                return int(DENIED)
+            if p[0] == 1.0:
+                return self._arm(now_s)
+            if p[0] == 0.0:
+                if not self.armed:
+                    return int(ACCEPTED)
+                if not snap.on_ground and p[1] != FORCE_DISARM_MAGIC:
+                    self._say(c.MAV_SEVERITY_CRITICAL, "Disarm refused: vehicle is flying")
+                    return int(FAILED)
+                self._disarm("Disarmed by command")
+                return int(ACCEPTED)
+            return int(DENIED)
+        if command == c.MAV_CMD_NAV_TAKEOFF:
+            return self._takeoff(p[6], frame, snap)
+        if command == c.MAV_CMD_DO_SET_MODE:
+            if not _finite(p[0], p[1]) or p[1] < 0 or p[1] > 2**32:
+                return int(DENIED)
+            if not int(p[0]) & c.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return int(UNSUPPORTED)
+            return int(ACCEPTED) if self.set_mode(int(p[1]), snap, now_s) else int(FAILED)
+        if command == c.MAV_CMD_NAV_LAND:
+            return int(ACCEPTED) if self.set_mode(Mode.LAND, snap, now_s) else int(FAILED)
+        if command == c.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return int(ACCEPTED) if self.set_mode(Mode.RTL, snap, now_s) else int(FAILED)
+        if command == c.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return self._message_interval_command(p[0], p[1], now_s)
+        if command == c.MAV_CMD_GET_MESSAGE_INTERVAL:
+            mid = int(p[0]) if _finite(p[0]) else -1
+            if mid not in self._intervals:
+                return int(DENIED)
+            interval = self._intervals[mid]
+            us = -1 if interval is None else int(interval * 1e6)
+            out.to_sender.append(dialect.MAVLink_message_interval_message(mid, us))
+            return int(ACCEPTED)
+        if command == c.MAV_CMD_REQUEST_MESSAGE:
+            mid = int(p[0]) if _finite(p[0]) and 0 <= p[0] < 2**24 else -1
+            return self._send_now(mid, snap, now_s, out)
+        if command == c.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return self._send_now(c.MAVLINK_MSG_ID_AUTOPILOT_VERSION, snap, now_s, out)
+        if command == c.MAV_CMD_GET_HOME_POSITION:
+            return self._send_now(c.MAVLINK_MSG_ID_HOME_POSITION, snap, now_s, out)
+        self.counters["unsupported_commands"] += 1
+        return int(UNSUPPORTED)
+
+    def _send_now(self, mid: int, snap: Snapshot, now_s: float, out: Outbox) -> int:
+        builder = telemetry.BUILDERS.get(mid)
+        if builder is None:
+            return int(DENIED)
+        reply = builder(self.status(snap, now_s), snap, now_s)
+        if reply is None:
+            return int(FAILED)
+        out.to_sender.append(reply)
+        return int(ACCEPTED)
+
+    def _message_interval_command(self, msg_id: float, interval_us: float, now_s: float) -> int:
+        if not _finite(msg_id, interval_us):
+            return int(DENIED)
+        mid = int(msg_id)
+        if mid not in self._intervals or interval_us > MAX_INTERVAL_US:
+            return int(DENIED)
+        if interval_us < 0:
+            self._set_interval(mid, None, now_s)
+        elif interval_us == 0:
+            self._set_interval(mid, 1.0 / telemetry.DEFAULT_RATES_HZ[mid], now_s)
+        else:
+            self._set_interval(mid, max(interval_us * 1e-6, 1e-3), now_s)
+        return int(ACCEPTED)
+
+    def _takeoff(self, alt: float, frame: int, snap: Snapshot) -> int:
+        if frame in _GLOBAL_AMSL_FRAMES:
+            alt = alt - self.home.alt_m
+        elif frame not in _GLOBAL_REL_FRAMES and frame not in _LOCAL_FRAMES:
+            return int(DENIED)
+        if not _finite(alt) or not 0.0 < alt <= MAX_TAKEOFF_ALT_M:
+            self._say(dialect.MAV_SEVERITY_WARNING, "Takeoff refused: bad altitude")
+            return int(DENIED)
+        if not self.armed or self.mode not in USER_TAKEOFF or not snap.on_ground:
+            self._say(dialect.MAV_SEVERITY_WARNING, "Takeoff refused: arm on ground in GUIDED")
+            return int(FAILED)
+        self._takeoff_alt = alt
+        self._landed_since = None
+        return int(ACCEPTED)
+
+    def _on_set_mode(self, msg: Message, snap: Snapshot, now_s: float, out: Outbox) -> None:
+        if msg.base_mode & dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            result = int(ACCEPTED) if self.set_mode(msg.custom_mode, snap, now_s) else int(FAILED)
+        else:
+            result = int(UNSUPPORTED)
+        # ArduPilot acks the SET_MODE message with its message id as the command.
+        self._ack(msg, dialect.MAVLINK_MSG_ID_SET_MODE, result, out)
+
+    # --- setpoints -----------------------------------------------------------------------
+
+    def _accept_setpoint(self, kind: str) -> bool:
+        if self.mode != Mode.GUIDED:
+            self.counters["setpoint_not_guided"] += 1
+            return False
+        self.counters[kind] += 1
+        return True
+
+    def _on_position_target_local(
+        self, msg: Message, snap: Snapshot, now_s: float, out: Outbox
+    ) -> None:
+        frame = msg.coordinate_frame
+        if frame not in _LOCAL_FRAMES:
+            self.counters["setpoint_unsupported"] += 1
+            return
+        parsed = _parse_mask(msg.type_mask)
+        if parsed is None:
+            self.counters["setpoint_unsupported"] += 1
+            return
+        use_pos, use_vel, use_yaw, use_rate = parsed
+        if not self._valid_setpoint(msg, use_pos, use_vel, use_yaw, use_rate):
+            return
+        yaw_ned = frames.psi_to_yaw(snap.yaw)
+        cy, sy = math.cos(yaw_ned), math.sin(yaw_ned)
+        position = None
+        if use_pos:
+            x, y = msg.x, msg.y
+            if frame == dialect.MAV_FRAME_BODY_OFFSET_NED:
+                x, y = cy * msg.x - sy * msg.y, sy * msg.x + cy * msg.y
+            if frame == dialect.MAV_FRAME_LOCAL_NED:
+                position = frames.ned_to_enu(x, y, msg.z)
+            else:  # offsets from the current position, as ArduPilot reads them
+                e, n, u = frames.ned_to_enu(x, y, msg.z)
+                position = (snap.east + e, snap.north + n, snap.alt + u)
+        velocity = None
+        if use_vel:
+            vx, vy = msg.vx, msg.vy
+            if frame in _BODY_FRAMES:  # forward/right -> north/east with the current yaw
+                vx, vy = cy * msg.vx - sy * msg.vy, sy * msg.vx + cy * msg.vy
+            velocity = frames.ned_to_enu(vx, vy, msg.vz)
+        yaw = None
+        if use_yaw:
+            yaw_abs = msg.yaw + (yaw_ned if frame == dialect.MAV_FRAME_BODY_OFFSET_NED else 0.0)
+            yaw = frames.yaw_to_psi(yaw_abs)
+        self._store_setpoint(msg, position, velocity, yaw, use_rate, now_s)
+
+    def _on_position_target_global(
+        self, msg: Message, snap: Snapshot, now_s: float, out: Outbox
+    ) -> None:
+        frame = msg.coordinate_frame
+        if frame not in _GLOBAL_AMSL_FRAMES and frame not in _GLOBAL_REL_FRAMES:
+            self.counters["setpoint_unsupported"] += 1
+            return
+        parsed = _parse_mask(msg.type_mask)
+        if parsed is None:
+            self.counters["setpoint_unsupported"] += 1
+            return
+        use_pos, use_vel, use_yaw, use_rate = parsed
+        position = None
+        if use_pos:
+            alt = msg.alt if frame in _GLOBAL_AMSL_FRAMES else msg.alt + self.home.alt_m
+            try:
+                point = frames.GeoPoint(msg.lat_int * 1e-7, msg.lon_int * 1e-7, alt)
+            except ValueError:
+                self.counters["setpoint_invalid"] += 1
+                return
+            position = frames.geodetic_to_enu(point, self.home)
+        if not self._valid_setpoint(msg, False, use_vel, use_yaw, use_rate, position):
+            return
+        velocity = frames.ned_to_enu(msg.vx, msg.vy, msg.vz) if use_vel else None
+        yaw = frames.yaw_to_psi(msg.yaw) if use_yaw else None
+        self._store_setpoint(msg, position, velocity, yaw, use_rate, now_s)
+
+    def _valid_setpoint(
+        self,
+        msg: Message,
+        use_pos: bool,
+        use_vel: bool,
+        use_yaw: bool,
+        use_rate: bool,
+        enu_position: tuple[float, float, float] | None = None,
+    ) -> bool:
+        ok = True
+        if use_pos:
+            ok = _finite(msg.x, msg.y, msg.z)
+            ok = ok and max(abs(msg.x), abs(msg.y)) <= MAX_SETPOINT_RANGE_M
+            ok = ok and MIN_SETPOINT_ALT_M <= -msg.z <= MAX_SETPOINT_ALT_M
+        if enu_position is not None:
+            e, n, u = enu_position
+            ok = ok and max(abs(e), abs(n)) <= MAX_SETPOINT_RANGE_M
+            ok = ok and MIN_SETPOINT_ALT_M <= u <= MAX_SETPOINT_ALT_M
+        if use_vel:
+            ok = ok and _finite(msg.vx, msg.vy, msg.vz)
+            ok = ok and max(abs(msg.vx), abs(msg.vy), abs(msg.vz)) <= MAX_SETPOINT_SPEED_MPS
+        if use_yaw:
+            ok = ok and _finite(msg.yaw)
+        if use_rate:
+            ok = ok and _finite(msg.yaw_rate) and abs(msg.yaw_rate) <= MAX_SETPOINT_YAW_RATE_RPS
+        if not ok:
+            self.counters["setpoint_invalid"] += 1
+        return ok
+
+    def _store_setpoint(
+        self,
+        msg: Message,
+        position: tuple[float, float, float] | None,
+        velocity: tuple[float, float, float] | None,
+        yaw: float | None,
+        use_rate: bool,
+        now_s: float,
+    ) -> None:
+        if not self._accept_setpoint("setpoints"):
+            return
+        yaw_rate = frames.yaw_rate_to_psi_rate(msg.yaw_rate) if use_rate else None
+        mask = int(msg.type_mask) & 0x0FFF
+        px, py, pz = frames.enu_to_ned(*position) if position is not None else (0.0, 0.0, 0.0)
+        vx, vy, vz = frames.enu_to_ned(*velocity) if velocity is not None else (0.0, 0.0, 0.0)
+        echo = telemetry.TargetEcho(
+            type_mask=mask,
+            x=px,
+            y=py,
+            z=pz,
+            vx=vx,
+            vy=vy,
+            vz=vz,
+            yaw=frames.psi_to_yaw(yaw) if yaw is not None else 0.0,
+            yaw_rate=float(msg.yaw_rate) if use_rate else 0.0,
+        )
+        previous = self.setpoint
+        gap = now_s - previous.received_s if previous is not None else math.inf
+        period = gap if 0.0 < gap <= STREAM_PERIOD_MAX_S else 0.0
+        course_rate = 0.0
+        if period > 0.0 and previous is not None:
+            course_rate = _course_rate(previous.velocity, velocity, period)
+            limit = self.params.limits().turn_rate_max_rps
+            course_rate = min(max(course_rate, -limit), limit)
+        self.setpoint = Setpoint(
+            position, velocity, yaw, yaw_rate, now_s, echo, period, course_rate
+        )
+
+    # --- parameters ----------------------------------------------------------------------
+
+    def _param_value(self, index: int) -> Message:
+        name = self.params.name_at(index)
+        assert name is not None
+        return dialect.MAVLink_param_value_message(
+            name.encode("ascii"),
+            self.params[name],
+            dialect.MAV_PARAM_TYPE_REAL32,
+            len(self.params),
+            index,
+        )
+
+    def _on_param_request_list(
+        self, msg: Message, snap: Snapshot, now_s: float, out: Outbox
+    ) -> None:
+        out.to_sender.extend(self._param_value(i) for i in range(len(self.params)))
+
+    def _on_param_request_read(
+        self, msg: Message, snap: Snapshot, now_s: float, out: Outbox
+    ) -> None:
+        index: int | None = msg.param_index
+        if index is None or index < 0:
+            index = self.params.index_of(_param_name(msg.param_id))
+        if index is None or self.params.name_at(index) is None:
+            self.counters["param_unknown"] += 1
+            return
+        out.to_sender.append(self._param_value(index))
+
+    def _on_param_set(self, msg: Message, snap: Snapshot, now_s: float, out: Outbox) -> None:
+        name = _param_name(msg.param_id)
+        index = self.params.index_of(name)
+        if index is None:
+            self.counters["param_unknown"] += 1
+            return
+        try:
+            self.params.set(name, float(msg.param_value))
+        except ParamError as exc:
+            self.counters["param_refused"] += 1
+            self._say(dialect.MAV_SEVERITY_WARNING, str(exc))
+            out.to_sender.append(self._param_value(index))
+            return
+        self.params_version += 1
+        out.to_all.append(self._param_value(index))
+
+    # --- streams, FTP, missions, time sync -----------------------------------------------
+
+    def _on_request_data_stream(
+        self, msg: Message, snap: Snapshot, now_s: float, out: Outbox
+    ) -> None:
+        stream = msg.req_stream_id
+        groups = (
+            list(telemetry.DATA_STREAMS.values())
+            if stream == dialect.MAV_DATA_STREAM_ALL
+            else [telemetry.DATA_STREAMS.get(stream, ())]
+        )
+        if not any(groups):
+            self.counters["unknown_data_stream"] += 1
+            return
+        rate = msg.req_message_rate
+        interval = 1.0 / rate if msg.start_stop and rate > 0 else None
+        for group in groups:
+            for mid in group:
+                self._set_interval(mid, interval, now_s)
+
+    def _on_ftp(self, msg: Message, snap: Snapshot, now_s: float, out: Outbox) -> None:
+        # No file system here: refuse at once so clients fall back (MAVProxy's parameters).
+        payload = bytes(msg.payload)
+        if len(payload) < _FTP_HEADER.size:
+            self.counters["ftp_malformed"] += 1
+            return
+        seq, session, opcode, *_ = _FTP_HEADER.unpack_from(payload)
+        if opcode in (_FTP_TERMINATE, _FTP_RESET):
+            reply_op, data = _FTP_ACK, b""
+        else:
+            error = _FTP_ERR_FILE_NOT_FOUND if opcode in _FTP_FILE_OPS else _FTP_ERR_UNKNOWN_COMMAND
+            reply_op, data = _FTP_NAK, bytes([error])
+        header = _FTP_HEADER.pack((seq + 1) & 0xFFFF, session, reply_op, len(data), opcode, 0, 0, 0)
+        body = (header + data).ljust(251, b"\x00")
+        out.to_sender.append(
+            dialect.MAVLink_file_transfer_protocol_message(
+                0, msg.get_srcSystem(), msg.get_srcComponent(), list(body)
+            )
+        )
+
+    def _on_mission_request_list(
+        self, msg: Message, snap: Snapshot, now_s: float, out: Outbox
+    ) -> None:
+        out.to_sender.append(
+            dialect.MAVLink_mission_count_message(
+                msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type
+            )
+        )
+
+    def _on_timesync(self, msg: Message, snap: Snapshot, now_s: float, out: Outbox) -> None:
+        if msg.tc1 == 0:
+            out.to_sender.append(dialect.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1))
+
+
+def _course_rate(
+    before: tuple[float, float, float] | None, after: tuple[float, float, float] | None, dt: float
+) -> float:
+    """Turn rate of the horizontal velocity between two setpoints; 0 if either is ~still."""
+    if before is None or after is None:
+        return 0.0
+    if math.hypot(before[0], before[1]) < 0.1 or math.hypot(after[0], after[1]) < 0.1:
+        return 0.0
+    turn = math.atan2(after[1], after[0]) - math.atan2(before[1], before[0])
+    return frames.wrap_pi(turn) / dt
+
+
+def _param_name(raw: object) -> str:
+    text = raw.decode("ascii", "replace") if isinstance(raw, bytes) else str(raw)
+    return text.split("\x00", 1)[0].strip()
+
+
+def _parse_mask(type_mask: int) -> tuple[bool, bool, bool, bool] | None:
+    """(use position, use velocity, use yaw, use yaw rate), or None when unsupported.
+
+    Position and velocity are all-or-nothing per vector; acceleration is not supported; at
+    least one of position and velocity must be given.
+    """
+    m = int(type_mask)
+    pos_bits, vel_bits, acc_bits = m & 0x7, (m >> 3) & 0x7, (m >> 6) & 0x7
+    if pos_bits not in (0, 7) or vel_bits not in (0, 7) or acc_bits != 7:
+        return None
+    use_pos, use_vel = pos_bits == 0, vel_bits == 0
+    if not (use_pos or use_vel):
+        return None
+    use_yaw = not m & dialect.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+    use_rate = not m & dialect.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+    return use_pos, use_vel, use_yaw, use_rate
+
+
+_HANDLERS = {
+    "COMMAND_LONG": Vehicle._on_command_long,
+    "COMMAND_INT": Vehicle._on_command_int,
+    "SET_MODE": Vehicle._on_set_mode,
+    "SET_POSITION_TARGET_LOCAL_NED": Vehicle._on_position_target_local,
+    "SET_POSITION_TARGET_GLOBAL_INT": Vehicle._on_position_target_global,
+    "PARAM_REQUEST_LIST": Vehicle._on_param_request_list,
+    "PARAM_REQUEST_READ": Vehicle._on_param_request_read,
+    "PARAM_SET": Vehicle._on_param_set,
+    "REQUEST_DATA_STREAM": Vehicle._on_request_data_stream,
+    "FILE_TRANSFER_PROTOCOL": Vehicle._on_ftp,
+    "MISSION_REQUEST_LIST": Vehicle._on_mission_request_list,
+    "TIMESYNC": Vehicle._on_timesync,
+}

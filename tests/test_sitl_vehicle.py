@@ -1,0 +1,622 @@
+"""The SITL vehicle and fleet core on simulated time, no sockets: deterministic and fast."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from agent import frames
+from sitl import dynamics
+from sitl.fleet import FleetConfig, FleetCore, VehicleSpec
+from sitl.mav import MavCodec, Message, SigningConfig, dialect
+from sitl.model import VehicleLimits
+from sitl.testing import hostile_message
+from sitl.vehicle import Mode, Vehicle
+
+HOME = frames.GeoPoint(-35.363261, 149.165230, 584.0)
+GUIDED = int(Mode.GUIDED)
+MASK_VEL_YAWRATE = 0x05C7  # MAVSDK's body-velocity mask: use vx, vy, vz and yaw rate
+MASK_VEL_YAW = 0x09C7  # MAVSDK's NED-velocity mask: use vx, vy, vz and yaw
+MASK_POS = 0x0DF8  # position only
+
+
+class Sim:
+    """A fleet core with a ground station codec, stepped by hand."""
+
+    def __init__(self, n: int = 1, **config: object) -> None:
+        specs = tuple(VehicleSpec(k + 1, HOME) for k in range(n))
+        self.core = FleetCore(FleetConfig(vehicles=specs, **config), wall_clock=lambda: 1.7e9)  # type: ignore[arg-type]
+        self.gcs = MavCodec(255, 190)
+        self.telemetry: list[list[Message]] = [[] for _ in range(n)]
+        self.replies: list[Message] = []
+
+    def send(self, msg: Message, index: int = 0) -> list[Message]:
+        return self.send_raw(self.gcs.encode(msg), index)
+
+    def send_raw(self, data: bytes, index: int = 0) -> list[Message]:
+        packets, _ = self.core.receive(index, data)
+        out: list[Message] = []
+        for pkt in packets.to_sender + packets.to_all:
+            out.extend(self.gcs.decode(pkt).messages)
+        return out
+
+    def ack(self, command: int, *params: float, index: int = 0) -> int:
+        p = [*params, *[0.0] * (7 - len(params))]
+        replies = self.send(
+            dialect.MAVLink_command_long_message(index + 1, 1, command, 0, *p), index
+        )
+        self.replies = replies
+        acks = [m for m in replies if m.get_type() == "COMMAND_ACK"]
+        assert len(acks) == 1 and acks[0].command == command
+        return int(acks[0].result)
+
+    def run(self, seconds: float) -> None:
+        for _ in range(round(seconds / self.core.dt)):
+            for i, packets in enumerate(self.core.tick()):
+                self.telemetry[i].extend(m for p in packets for m in self.gcs.decode(p).messages)
+
+    def last(self, kind: str, index: int = 0) -> Message:
+        return next(m for m in reversed(self.telemetry[index]) if m.get_type() == kind)
+
+    def snap(self, index: int = 0) -> dynamics.Snapshot:
+        return self.core.snapshot(index)
+
+    def setpoint(self, mask: int, **f: float) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED; `frame` (default LOCAL_NED) and fields by name."""
+        frame = int(f.pop("frame", dialect.MAV_FRAME_LOCAL_NED))
+        v = {k: f.get(k, 0.0) for k in ("x", "y", "z", "vx", "vy", "vz", "yaw", "yaw_rate")}
+        self.send(
+            dialect.MAVLink_set_position_target_local_ned_message(
+                0,
+                1,
+                1,
+                frame,
+                mask,
+                v["x"],
+                v["y"],
+                v["z"],
+                v["vx"],
+                v["vy"],
+                v["vz"],
+                0,
+                0,
+                0,
+                v["yaw"],
+                v["yaw_rate"],
+            )
+        )
+
+    def fly(self, alt: float = 10.0) -> None:
+        assert self.ack(dialect.MAV_CMD_DO_SET_MODE, 1, GUIDED) == dialect.MAV_RESULT_ACCEPTED
+        assert self.ack(dialect.MAV_CMD_COMPONENT_ARM_DISARM, 1) == dialect.MAV_RESULT_ACCEPTED
+        assert self.ack(dialect.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt) == 0
+        self.run(alt / 2.5 + 4.0)
+        assert self.snap().alt == pytest.approx(alt, abs=0.2)
+
+
+@pytest.fixture
+def sim() -> Iterator[Sim]:
+    yield Sim()
+
+
+def test_streams_every_default_message(sim: Sim) -> None:
+    sim.run(5.2)
+    kinds = {m.get_type() for m in sim.telemetry[0]}
+    for name in (
+        "HEARTBEAT",
+        "SYS_STATUS",
+        "GPS_RAW_INT",
+        "GLOBAL_POSITION_INT",
+        "LOCAL_POSITION_NED",
+        "ATTITUDE",
+        "VFR_HUD",
+        "EXTENDED_SYS_STATE",
+        "HOME_POSITION",
+        "BATTERY_STATUS",
+    ):
+        assert name in kinds
+    beats = [m for m in sim.telemetry[0] if m.get_type() == "HEARTBEAT"]
+    assert len(beats) in (5, 6)  # 1 Hz
+    hb = beats[-1]
+    assert (hb.type, hb.autopilot) == (
+        dialect.MAV_TYPE_QUADROTOR,
+        dialect.MAV_AUTOPILOT_ARDUPILOTMEGA,
+    )
+    assert hb.custom_mode == Mode.STABILIZE
+    assert sim.last("LOCAL_POSITION_NED").time_boot_ms == pytest.approx(5000, abs=300)
+
+
+def test_takeoff_guided_velocity_moves_north_east_and_yaws_clockwise(sim: Sim) -> None:
+    sim.fly(10.0)
+    ext = sim.last("EXTENDED_SYS_STATE")
+    assert ext.landed_state == dialect.MAV_LANDED_STATE_IN_AIR
+    assert sim.last("HEARTBEAT").base_mode & dialect.MAV_MODE_FLAG_SAFETY_ARMED
+    start = sim.snap()
+    yaw0 = sim.last("ATTITUDE").yaw
+    for _ in range(10):  # 2 s of north + east at 5 Hz, turning clockwise at 0.3 rad/s
+        sim.setpoint(MASK_VEL_YAWRATE, vx=3.0, vy=2.0, yaw_rate=0.3)
+        sim.run(0.2)
+    sim.run(0.1)
+    lp = sim.last("LOCAL_POSITION_NED")
+    x0, y0, _ = frames.enu_to_ned(start.east, start.north, start.alt)
+    assert lp.x - x0 > 2.0 and lp.y - y0 > 1.0  # moved north and east
+    assert lp.vx == pytest.approx(3.0, abs=0.3) and lp.vy == pytest.approx(2.0, abs=0.3)
+    assert lp.z == pytest.approx(-10.0, abs=0.1)  # altitude held
+    att = sim.last("ATTITUDE")
+    assert att.yawspeed == pytest.approx(0.3, abs=1e-6)
+    assert frames.wrap_pi(att.yaw - yaw0) == pytest.approx(0.3 * 2.1, abs=0.1)  # clockwise
+    target = sim.last("POSITION_TARGET_LOCAL_NED")
+    assert (target.vx, target.vy, target.type_mask) == (3.0, 2.0, MASK_VEL_YAWRATE)
+
+
+def test_guided_velocity_stops_three_seconds_after_last_setpoint(sim: Sim) -> None:
+    sim.fly()
+    sim.setpoint(MASK_VEL_YAW, vx=4.0, yaw=0.0)
+    sim.run(2.9)
+    assert sim.snap().speed == pytest.approx(4.0, abs=0.05)
+    sim.run(0.2)  # past GUID_TIMEOUT = 3 s: stop and hold
+    sim.run(3.0)
+    assert sim.snap().speed < 0.1
+    assert sim.core.vehicles[0].counters["guided_timeouts"] == 1
+    assert sim.core.vehicles[0].mode == Mode.GUIDED
+    assert sim.snap().alt == pytest.approx(10.0, abs=0.1)
+
+
+def test_guid_timeout_param_changes_the_timeout(sim: Sim) -> None:
+    sim.fly()
+    replies = sim.send(dialect.MAVLink_param_set_message(1, 1, b"GUID_TIMEOUT", 1.0, 9))
+    assert replies[0].param_value == pytest.approx(1.0)
+    sim.setpoint(MASK_VEL_YAW, vy=4.0, yaw=0.0)
+    sim.run(1.5)
+    assert sim.core.vehicles[0].counters["guided_timeouts"] == 1
+
+
+def test_body_frame_velocity_is_rotated_by_yaw(sim: Sim) -> None:
+    sim.fly()
+    sim.setpoint(MASK_VEL_YAW, vx=0.0, vy=0.0, yaw=math.pi / 2)  # face east
+    sim.run(4.0)
+    assert sim.last("ATTITUDE").yaw == pytest.approx(math.pi / 2, abs=0.02)
+    sim.setpoint(MASK_VEL_YAWRATE, frame=dialect.MAV_FRAME_BODY_NED, vx=2.0)  # forward
+    sim.run(2.0)
+    lp = sim.last("LOCAL_POSITION_NED")
+    assert lp.vy == pytest.approx(2.0, abs=0.1) and abs(lp.vx) < 0.1  # forward is east now
+
+
+def test_position_setpoint_flies_there(sim: Sim) -> None:
+    sim.fly()
+    sim.setpoint(MASK_POS, x=-20.0, y=15.0, z=-20.0)
+    sim.run(15.0)
+    lp = sim.last("LOCAL_POSITION_NED")
+    assert (lp.x, lp.y, lp.z) == pytest.approx((-20.0, 15.0, -20.0), abs=0.3)
+
+
+def test_global_int_setpoint_matches_local(sim: Sim) -> None:
+    sim.fly()
+    goal = frames.ned_to_geodetic(30.0, -10.0, -15.0, HOME)
+    sim.send(
+        dialect.MAVLink_set_position_target_global_int_message(
+            0,
+            1,
+            1,
+            dialect.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            MASK_POS,
+            frames.deg_to_e7(goal.lat_deg),
+            frames.deg_to_e7(goal.lon_deg),
+            15.0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+    )
+    sim.run(15.0)
+    lp = sim.last("LOCAL_POSITION_NED")
+    assert (lp.x, lp.y, lp.z) == pytest.approx((30.0, -10.0, -15.0), abs=0.3)
+
+
+def test_global_and_local_position_agree(sim: Sim) -> None:
+    sim.fly(12.0)
+    sim.setpoint(MASK_POS, x=40.0, y=-25.0, z=-12.0)
+    sim.run(15.0)
+    gp, lp = sim.last("GLOBAL_POSITION_INT"), sim.last("LOCAL_POSITION_NED")
+    point = frames.GeoPoint(frames.e7_to_deg(gp.lat), frames.e7_to_deg(gp.lon), gp.alt / 1000.0)
+    n, e, d = frames.geodetic_to_ned(point, HOME)
+    assert (n, e, d) == pytest.approx((lp.x, lp.y, lp.z), abs=0.05)
+    assert gp.relative_alt == pytest.approx(-lp.z * 1000.0, abs=20)
+
+
+def test_arming_refused_until_ready_then_accepted() -> None:
+    sim = Sim(ready_after_s=2.0)
+    failed = dialect.MAV_RESULT_FAILED
+    assert sim.ack(dialect.MAV_CMD_COMPONENT_ARM_DISARM, 1) == failed
+    assert any(m.get_type() == "STATUSTEXT" and "PreArm" in m.text for m in sim.replies)
+    assert sim.ack(dialect.MAV_CMD_DO_SET_MODE, 1, GUIDED) == failed
+    sim.run(0.5)
+    prearm = dialect.MAV_SYS_STATUS_PREARM_CHECK
+    assert not sim.last("SYS_STATUS").onboard_control_sensors_health & prearm
+    sim.run(1.6)
+    assert sim.ack(dialect.MAV_CMD_DO_SET_MODE, 1, GUIDED) == dialect.MAV_RESULT_ACCEPTED
+    assert sim.ack(dialect.MAV_CMD_COMPONENT_ARM_DISARM, 1) == dialect.MAV_RESULT_ACCEPTED
+    sim.run(1.1)
+    assert sim.last("SYS_STATUS").onboard_control_sensors_health & prearm
+
+
+def test_mode_and_arming_refusals(sim: Sim) -> None:
+    res = dialect
+    assert sim.ack(res.MAV_CMD_DO_SET_MODE, 1, 99) == res.MAV_RESULT_FAILED  # unknown mode
+    assert sim.ack(res.MAV_CMD_DO_SET_MODE, 0, GUIDED) == res.MAV_RESULT_UNSUPPORTED  # no custom
+    assert sim.ack(res.MAV_CMD_DO_SET_MODE, math.nan, GUIDED) == res.MAV_RESULT_DENIED
+    assert (
+        sim.ack(res.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10) == res.MAV_RESULT_FAILED
+    )  # disarmed
+    assert sim.ack(res.MAV_CMD_DO_SET_MODE, 1, int(Mode.RTL)) == res.MAV_RESULT_ACCEPTED
+    assert sim.ack(res.MAV_CMD_COMPONENT_ARM_DISARM, 1) == res.MAV_RESULT_FAILED  # RTL not armable
+    assert sim.ack(res.MAV_CMD_DO_SET_MODE, 1, GUIDED) == res.MAV_RESULT_ACCEPTED
+    assert sim.ack(res.MAV_CMD_COMPONENT_ARM_DISARM, 1) == res.MAV_RESULT_ACCEPTED
+    assert sim.ack(res.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, math.nan) == res.MAV_RESULT_DENIED
+    assert sim.ack(res.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1e6) == res.MAV_RESULT_DENIED
+    assert sim.ack(res.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5) == res.MAV_RESULT_ACCEPTED
+    sim.run(4.0)
+    assert sim.ack(res.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5) == res.MAV_RESULT_FAILED  # flying
+    assert sim.ack(res.MAV_CMD_COMPONENT_ARM_DISARM, 0) == res.MAV_RESULT_FAILED  # in the air
+    assert sim.ack(12345) == res.MAV_RESULT_UNSUPPORTED
+    set_mode = sim.send(dialect.MAVLink_set_mode_message(1, 1, int(Mode.LOITER)))
+    assert [(m.command, m.result) for m in set_mode if m.get_type() == "COMMAND_ACK"] == [
+        (dialect.MAVLINK_MSG_ID_SET_MODE, res.MAV_RESULT_ACCEPTED)
+    ]
+    assert sim.core.vehicles[0].mode == Mode.LOITER
+
+
+def test_force_disarm_in_flight_and_fall(sim: Sim) -> None:
+    sim.fly(5.0)
+    assert sim.ack(dialect.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == dialect.MAV_RESULT_ACCEPTED
+    sim.run(3.0)
+    assert sim.snap().alt == 0.0 and not sim.core.vehicles[0].armed
+
+
+def test_land_disarms_and_rtl_returns_home(sim: Sim) -> None:
+    sim.fly(10.0)
+    sim.setpoint(MASK_POS, x=20.0, y=20.0, z=-10.0)
+    sim.run(10.0)
+    assert sim.ack(dialect.MAV_CMD_NAV_RETURN_TO_LAUNCH) == dialect.MAV_RESULT_ACCEPTED
+    sim.run(10.0)
+    assert sim.snap().alt == pytest.approx(15.0, abs=0.2)  # RTL_ALT = 15 m
+    sim.run(30.0)
+    s = sim.snap()
+    assert math.hypot(s.east, s.north) < 0.6 and s.alt == 0.0
+    assert not sim.core.vehicles[0].armed
+    sim2 = Sim()
+    sim2.fly(4.0)
+    assert sim2.ack(dialect.MAV_CMD_NAV_LAND) == dialect.MAV_RESULT_ACCEPTED
+    sim2.run(1.0)
+    assert sim2.last("EXTENDED_SYS_STATE").landed_state == dialect.MAV_LANDED_STATE_LANDING
+    sim2.run(10.0)
+    assert sim2.snap().alt == 0.0 and not sim2.core.vehicles[0].armed
+
+
+def test_auto_disarm_on_the_ground(sim: Sim) -> None:
+    sim.ack(dialect.MAV_CMD_DO_SET_MODE, 1, GUIDED)
+    sim.ack(dialect.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    sim.run(9.5)
+    assert sim.core.vehicles[0].armed
+    sim.run(1.0)
+    assert not sim.core.vehicles[0].armed
+
+
+def test_parameter_protocol(sim: Sim) -> None:
+    values = sim.send(dialect.MAVLink_param_request_list_message(1, 1))
+    assert len(values) == values[0].param_count >= 10
+    assert [v.param_index for v in values] == list(range(len(values)))
+    names = {v.param_id: v.param_value for v in values}
+    assert names["WPNAV_SPEED"] == 1000.0 and names["GUID_TIMEOUT"] == 3.0
+    by_name = sim.send(dialect.MAVLink_param_request_read_message(1, 1, b"WPNAV_SPEED", -1))
+    by_index = sim.send(
+        dialect.MAVLink_param_request_read_message(1, 1, b"", by_name[0].param_index)
+    )
+    assert by_index[0].param_id == "WPNAV_SPEED"
+    assert sim.send(dialect.MAVLink_param_request_read_message(1, 1, b"NOPE", -1)) == []
+    ok = sim.send(dialect.MAVLink_param_set_message(1, 1, b"WPNAV_SPEED", 300.0, 9))
+    assert ok[0].param_value == 300.0
+    for bad in (math.nan, 1e9, -5.0):
+        refused = sim.send(dialect.MAVLink_param_set_message(1, 1, b"WPNAV_SPEED", bad, 9))
+        assert refused[0].param_value == 300.0  # echo of the unchanged value
+    refused = sim.send(dialect.MAVLink_param_set_message(1, 1, b"SYSID_THISMAV", 7, 9))
+    assert refused[0].param_value == 1.0
+    assert sim.core.model.limits(0).speed_max_mps == pytest.approx(3.0)
+    sim.fly()
+    sim.setpoint(MASK_VEL_YAW, vx=8.0)
+    sim.run(2.0)
+    assert sim.snap().speed == pytest.approx(3.0, abs=0.01)  # the new speed limit holds
+
+
+def test_message_interval_and_data_streams(sim: Sim) -> None:
+    att = dialect.MAVLINK_MSG_ID_ATTITUDE
+    assert sim.ack(dialect.MAV_CMD_SET_MESSAGE_INTERVAL, att, 500_000) == 0
+    sim.run(2.01)
+    assert sum(m.get_type() == "ATTITUDE" for m in sim.telemetry[0]) in (4, 5)
+    assert sim.ack(dialect.MAV_CMD_SET_MESSAGE_INTERVAL, att, -1) == 0
+    sim.telemetry[0].clear()
+    sim.run(1.0)
+    assert not any(m.get_type() == "ATTITUDE" for m in sim.telemetry[0])
+    assert sim.ack(dialect.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == dialect.MAV_RESULT_DENIED
+    assert sim.ack(dialect.MAV_CMD_SET_MESSAGE_INTERVAL, att, math.nan) == dialect.MAV_RESULT_DENIED
+    sim.send(dialect.MAVLink_request_data_stream_message(1, 1, dialect.MAV_DATA_STREAM_ALL, 20, 1))
+    sim.telemetry[0].clear()
+    sim.run(1.0)
+    assert sum(m.get_type() == "GLOBAL_POSITION_INT" for m in sim.telemetry[0]) in (20, 21)
+    assert sum(m.get_type() == "ATTITUDE" for m in sim.telemetry[0]) in (20, 21)
+
+
+def test_request_message_and_capabilities(sim: Sim) -> None:
+    replies = sim.send(
+        dialect.MAVLink_command_long_message(
+            1,
+            1,
+            dialect.MAV_CMD_REQUEST_MESSAGE,
+            0,
+            dialect.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+    )
+    kinds = [m.get_type() for m in replies]
+    assert "AUTOPILOT_VERSION" in kinds and "COMMAND_ACK" in kinds
+    version = next(m for m in replies if m.get_type() == "AUTOPILOT_VERSION")
+    assert version.capabilities & dialect.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    home = sim.send(
+        dialect.MAVLink_command_long_message(
+            1, 1, dialect.MAV_CMD_GET_HOME_POSITION, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+    )
+    hp = next(m for m in home if m.get_type() == "HOME_POSITION")
+    assert hp.latitude == frames.deg_to_e7(HOME.lat_deg)
+    assert sim.ack(dialect.MAV_CMD_REQUEST_MESSAGE, 60000) == dialect.MAV_RESULT_DENIED
+    assert sim.ack(dialect.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1) == 0
+
+
+def test_command_int_takeoff_amsl(sim: Sim) -> None:
+    sim.ack(dialect.MAV_CMD_DO_SET_MODE, 1, GUIDED)
+    sim.ack(dialect.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    replies = sim.send(
+        dialect.MAVLink_command_int_message(
+            1,
+            1,
+            dialect.MAV_FRAME_GLOBAL_INT,
+            dialect.MAV_CMD_NAV_TAKEOFF,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            HOME.alt_m + 6.0,
+        )
+    )
+    assert replies[0].result == dialect.MAV_RESULT_ACCEPTED
+    sim.run(7.0)
+    assert sim.snap().alt == pytest.approx(6.0, abs=0.1)
+
+
+def test_ftp_is_refused_with_a_nak(sim: Sim) -> None:
+    payload = bytes([5, 0, 0, 4, 0, 0, 0, 0, 0, 0, 0, 0]).ljust(251, b"\0")  # OpenFileRO, seq 5
+    replies = sim.send(dialect.MAVLink_file_transfer_protocol_message(0, 1, 1, list(payload)))
+    body = bytes(replies[0].payload)
+    assert body[0] == 6 and body[3] == 129 and body[5] == 4 and body[12] == 10  # NAK FileNotFound
+
+
+@pytest.mark.parametrize(
+    "fields",
+    [
+        {"vx": math.nan},
+        {"vy": math.inf},
+        {"vx": 1e6},
+        {"yaw_rate": math.nan},
+        {"yaw_rate": 1e3},
+    ],
+)
+def test_bad_setpoints_are_ignored_and_counted(sim: Sim, fields: dict[str, float]) -> None:
+    sim.fly()
+    sim.setpoint(MASK_VEL_YAWRATE, **fields)
+    sim.run(1.0)
+    v = sim.core.vehicles[0]
+    assert v.counters["setpoint_invalid"] == 1 and v.setpoint is None
+    assert np.isfinite(sim.core.state.horizontal).all() and sim.snap().speed == 0.0
+
+
+def test_unsupported_masks_and_frames_are_counted(sim: Sim) -> None:
+    sim.fly()
+    sim.setpoint(0x0000)  # accelerations too
+    sim.setpoint(0x0FFE)  # x only
+    sim.setpoint(0x0FFF)  # nothing at all
+    sim.setpoint(MASK_VEL_YAW, frame=dialect.MAV_FRAME_GLOBAL)  # wrong frame for LOCAL_NED
+    sim.setpoint(MASK_POS, z=-1e6)  # absurd altitude
+    v = sim.core.vehicles[0]
+    assert v.counters["setpoint_unsupported"] == 4 and v.counters["setpoint_invalid"] == 1
+    assert v.setpoint is None
+
+
+def test_setpoints_outside_guided_are_ignored(sim: Sim) -> None:
+    sim.fly()
+    sim.ack(dialect.MAV_CMD_DO_SET_MODE, 1, int(Mode.LOITER))
+    sim.setpoint(MASK_VEL_YAW, vx=3.0)
+    sim.run(1.0)
+    assert sim.snap().speed == 0.0
+    assert sim.core.vehicles[0].counters["setpoint_not_guided"] == 1
+
+
+def test_messages_for_other_systems_are_ignored() -> None:
+    sim = Sim(n=2)
+    replies = sim.send(
+        dialect.MAVLink_command_long_message(
+            2, 1, dialect.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+        ),
+        index=0,
+    )
+    assert replies == [] and sim.core.vehicles[0].counters["other_target"] == 1
+
+
+def test_garbage_is_counted_not_raised(sim: Sim) -> None:
+    rng = np.random.default_rng(1)
+    good = sim.gcs.encode(dialect.MAVLink_param_request_list_message(1, 1))
+    for _ in range(300):
+        sim.send_raw(rng.bytes(int(rng.integers(0, 300))))
+        mutated = bytearray(good)
+        mutated[int(rng.integers(0, len(mutated)))] ^= 1 << int(rng.integers(0, 8))
+        sim.send_raw(bytes(mutated))
+        sim.send_raw(good[: int(rng.integers(0, len(good)))])
+    counters = sim.core.link_counters[0]
+    assert counters["bad_packets"] > 300
+    assert sim.core.faults[0] == 0
+
+
+def test_one_failing_vehicle_does_not_stop_the_others(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    sim = Sim(n=3)
+    broken = sim.core.vehicles[1]
+
+    def explode(*args: object) -> None:
+        raise RuntimeError("simulated vehicle fault")
+
+    monkeypatch.setattr(broken, "control", explode)
+    monkeypatch.setattr(broken, "handle", explode)
+    sim.send(dialect.MAVLink_param_request_list_message(2, 1), index=1)
+    sim.run(2.0)
+    assert sim.core.faults[1] > 0 and sim.core.faults[0] == sim.core.faults[2] == 0
+    assert any(m.get_type() == "HEARTBEAT" for m in sim.telemetry[0])
+    assert any(m.get_type() == "HEARTBEAT" for m in sim.telemetry[2])
+
+
+def test_a_non_finite_state_is_contained_to_its_vehicle() -> None:
+    sim = Sim(n=3)
+    sim.core.state.alt[1] = math.nan
+    sim.core.state.horizontal[1, 0] = math.inf
+    sim.run(0.1)
+    assert np.isfinite(sim.core.state.alt).all() and np.isfinite(sim.core.state.horizontal).all()
+    assert sim.core.faults == {1: 1}
+
+
+def test_signing_accepts_signed_and_refuses_unsigned() -> None:
+    key = bytes(range(32))
+    sim = Sim(signing=SigningConfig(key))
+    arm = dialect.MAVLink_command_long_message(
+        1, 1, dialect.MAV_CMD_DO_SET_MODE, 0, 1, GUIDED, 0, 0, 0, 0, 0
+    )
+    assert sim.send(arm) == []  # the GCS codec does not sign: refused silently
+    assert sim.core.link_counters[0]["unsigned_rejected"] == 1
+    radio = dialect.MAVLink_radio_status_message(200, 200, 100, 0, 0, 0, 0)
+    sim.send(radio)  # RADIO_STATUS may come unsigned
+    assert sim.core.link_counters[0]["unsigned_rejected"] == 1
+    signed_gcs = MavCodec(255, 190, SigningConfig(key, link_id=1), wall_clock=lambda: 1.7e9)
+    packets, _ = sim.core.receive(0, signed_gcs.encode(arm))
+    acks = [m for p in packets.to_sender for m in signed_gcs.decode(p).messages]
+    assert acks[0].result == dialect.MAV_RESULT_ACCEPTED and acks[0]._signed
+    wrong = MavCodec(255, 190, SigningConfig(bytes(32)), wall_clock=lambda: 1.7e9)
+    packets, _ = sim.core.receive(0, wrong.encode(arm))
+    assert packets.to_sender == []
+    assert sim.core.link_counters[0]["unsigned_rejected"] == 2
+
+
+def test_dynamics_limits_and_ground() -> None:
+    state = dynamics.FleetState.zeros(2)
+    model = dynamics.FleetModel(
+        [VehicleLimits(), VehicleLimits(speed_max_mps=2.0)], [dynamics.Gains()] * 2
+    )
+    cmd = dynamics.FleetCommands.hold(2)
+    cmd.motors_on[:] = True
+    cmd.alt_target[:] = 5.0
+    cmd.vel_east[:] = 9.0
+    for _ in range(500):
+        state = dynamics.step(state, cmd, model, 0.02)
+    assert state.alt == pytest.approx([5.0, 5.0], abs=0.05)
+    assert state.horizontal[:, 2] == pytest.approx([9.0, 2.0], abs=0.01)
+    cmd.motors_on[:] = False
+    for _ in range(200):
+        state = dynamics.step(state, cmd, model, 0.02)
+    assert (state.alt == 0.0).all() and (state.horizontal[:, 2] == 0.0).all()
+
+
+def test_vehicle_refuses_bad_construction() -> None:
+    with pytest.raises(ValueError, match="system id"):
+        Vehicle(0, HOME)
+    with pytest.raises(ValueError, match="ready_after"):
+        Vehicle(1, HOME, ready_after_s=math.nan)
+    assert Vehicle(1, HOME).mode == Mode.STABILIZE
+
+
+@pytest.mark.slow
+def test_hostile_messages_cause_no_fault_and_it_still_flies() -> None:
+    sim = Sim(n=2)
+    rng = np.random.default_rng(7)
+    sim.fly()
+    for i in range(6000):
+        sim.send(hostile_message(rng, int(rng.choice([0, 1, 1, 2]))))
+        if i % 20 == 0:
+            sim.run(0.02)
+    assert sim.core.faults == {}
+    assert np.isfinite(sim.core.state.horizontal).all() and np.isfinite(sim.core.state.alt).all()
+    assert sim.core.vehicles[0].counters["setpoint_unsupported"] > 100
+    # Put back what the fuzz may legally have changed, then fly again.
+    for name, value in {"SIM_SPD_MIN": 0.0, "SIM_TAU_SPD": 0.5, "GUID_TIMEOUT": 3.0}.items():
+        sim.send(dialect.MAVLink_param_set_message(1, 1, name.encode(), value, 9))
+    sim.ack(dialect.MAV_CMD_DO_SET_MODE, 1, int(Mode.STABILIZE))
+    sim.ack(dialect.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
+    sim.run(5.0)
+    sim.fly(5.0)
+    sim.setpoint(MASK_VEL_YAW, vx=2.0)
+    sim.run(2.0)
+    assert sim.last("LOCAL_POSITION_NED").vx == pytest.approx(2.0, abs=0.05)
+
+
+def test_attitude_tilts_into_the_acceleration(sim: Sim) -> None:
+    sim.fly()
+    sim.setpoint(MASK_VEL_YAW, vx=5.0, yaw=0.0)  # accelerate north while facing north
+    sim.run(0.3)
+    att = sim.last("ATTITUDE")
+    assert att.pitch < -0.1 and abs(att.roll) < 0.01  # nose down
+    sim.setpoint(MASK_VEL_YAW, vx=5.0, yaw=-math.pi / 2)  # face west, fly north: north is right
+    sim.run(3.0)
+    sim.setpoint(MASK_VEL_YAW, vx=0.0, yaw=-math.pi / 2)  # brake
+    sim.run(0.2)
+    att = sim.last("ATTITUDE")
+    assert att.roll < -0.1  # decelerating = accelerating south = to the left: left wing down
+
+
+def test_fixed_velocity_with_yaw_rate_flies_straight_while_the_body_turns(sim: Sim) -> None:
+    sim.fly()
+    for _ in range(15):  # 3 s of the same north velocity with a yaw rate, at 5 Hz
+        sim.setpoint(MASK_VEL_YAWRATE, vx=4.0, yaw_rate=0.5)
+        sim.run(0.2)
+    lp, att = sim.last("LOCAL_POSITION_NED"), sim.last("ATTITUDE")
+    assert lp.vx == pytest.approx(4.0, abs=0.05) and abs(lp.vy) < 0.05  # course stays north
+    assert att.yawspeed == pytest.approx(0.5)
+
+
+def test_turning_setpoint_stream_is_tracked_without_lag(sim: Sim) -> None:
+    sim.fly()
+    rate, speed = 0.4, 5.0  # the setpoint turns clockwise seen from above (NED yaw sense)
+    errors = []
+    for k in range(40):
+        heading = rate * 0.2 * k  # of the velocity, clockwise from north
+        vx, vy = speed * math.cos(heading), speed * math.sin(heading)
+        sim.setpoint(MASK_VEL_YAWRATE, vx=vx, vy=vy, yaw_rate=rate)
+        sim.run(0.2)
+        s = sim.snap()
+        # Compare with the setpoint predicted to now, when the next one is due.
+        course_ned = frames.psi_to_yaw(s.course)
+        errors.append(frames.wrap_pi(course_ned - (heading + rate * 0.2)))
+    assert max(abs(e) for e in errors[10:]) < 0.02  # a lag would be rate * tau = 0.2 rad
+    assert sim.snap().speed == pytest.approx(speed, abs=0.05)
