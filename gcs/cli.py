@@ -15,6 +15,7 @@ import json
 import math
 import statistics
 import sys
+import tomllib
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -22,7 +23,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from agent.guidance.params import ConfigError, SolverName
+from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass
 from gcs.scenario import Scenario, load_defaults, load_scenario
 
 EXIT_OK = 0
@@ -96,13 +97,34 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def parameter_overrides(assignments: Sequence[str]) -> dict[str, Any]:
+    """`--set key=value` pairs, each value read as a TOML value (numbers, strings, arrays)."""
+    table: dict[str, Any] = {}
+    for assignment in assignments:
+        key, sep, value = assignment.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set expects key=value, got {assignment!r}")
+        try:
+            table[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            table[key.strip()] = value  # a bare word: take it as a string
+    return table
+
+
+def with_overrides(scenario: Scenario, overrides: dict[str, Any]) -> Scenario:
+    """The scenario with [params] keys replaced, validated like the scenario file itself."""
+    if not overrides:
+        return scenario
+    current = {f.name: getattr(scenario.params, f.name) for f in dataclasses.fields(GuidanceParams)}
+    params = build_dataclass(GuidanceParams, {**current, **overrides}, "--set")
+    return dataclasses.replace(scenario, params=params)
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
-    scenario = load_scenario(Path(args.scenario))
+    overrides = parameter_overrides(args.set)
     if args.solver:
-        solver: SolverName = args.solver
-        scenario = dataclasses.replace(
-            scenario, params=dataclasses.replace(scenario.params, solver=solver)
-        )
+        overrides["solver"] = args.solver
+    scenario = with_overrides(load_scenario(Path(args.scenario)), overrides)
     if args.runs < 1:
         raise ConfigError("--runs must be at least 1")
     out_dir: Path = Path(args.out)
@@ -194,6 +216,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--solver", choices=["osqp", "daqp", "daqp-miqp"], help="override the QP solver"
     )
     sim.add_argument("--no-record", action="store_true", help="skip the rerun recordings")
+    sim.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a guidance parameter, e.g. --set k_target=0.25 (repeatable)",
+    )
     sim.set_defaults(handler=cmd_sim)
 
     figures = sub.add_parser("figures", help="draw the paper's figures from a run directory")

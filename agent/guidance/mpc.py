@@ -144,11 +144,12 @@ class OsqpBackend:
             eps_abs=params.solver_eps,
             eps_rel=params.solver_eps,
             max_iter=params.solver_max_iter,
-            polish=False,
+            polishing=False,
             warm_starting=True,
             adaptive_rho=True,
         )
         self._n_var = n_var
+        self._n_rows = n_row + n_var
 
     def solve(
         self,
@@ -166,21 +167,25 @@ class OsqpBackend:
             u=np.concatenate((upper, var_upper)),
             Ax=stacked[self._rows, self._cols],
         )
-        result = self._solver.solve()
+        result = self._solver.solve(raise_error=False)
         z = None if result.x is None else np.asarray(result.x, dtype=np.float64)
         usable = z is not None and z.shape == (self._n_var,) and bool(np.all(np.isfinite(z)))
-        status_val = int(result.info.status_val)
-        if status_val == osqp.constant("OSQP_SOLVED") and usable:
+        outcome = osqp.SolverStatus(int(result.info.status_val))
+        if outcome is osqp.SolverStatus.OSQP_SOLVED and usable:
             status = SolveStatus.SOLVED
-        elif usable and status_val in (
-            osqp.constant("OSQP_SOLVED_INACCURATE"),
-            osqp.constant("OSQP_MAX_ITER_REACHED"),
+        elif usable and outcome in (
+            osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+            osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
         ):
             status = SolveStatus.INACCURATE
         else:
             status = SolveStatus.FAILED
         solver_ms = 1e3 * float(result.info.solve_time + result.info.update_time)
         return QpResult(z if usable else None, status, int(result.info.iter), solver_ms)
+
+    def forget(self) -> None:
+        """Drop the warm start after a failed solve, so one bad tick cannot spoil the next."""
+        self._solver.warm_start(x=np.zeros(self._n_var), y=np.zeros(self._n_rows))
 
 
 DAQP_INFINITY = 1e30
@@ -240,6 +245,9 @@ class DaqpBackend:
             status = SolveStatus.FAILED
         solver_ms = 1e3 * float(info["solve_time"] + info["setup_time"])
         return QpResult(z if usable else None, status, int(info["iterations"]), solver_ms)
+
+    def forget(self) -> None:
+        """DAQP solves each tick from scratch: nothing to drop."""
 
 
 class TrackingMpc:
@@ -388,7 +396,8 @@ class TrackingMpc:
         """Min-speed facet normal at steps 1..n_p: from the current heading towards the goal
         heading at the turn rate the lateral acceleration allows, one step at a time."""
         p = self.params
-        rate = p.accel_normal_max_mps2 / max(speed, p.speed_min_mps)
+        # Turn rate at the speed flown, never faster than at 0.5 m/s (V_min may be 0).
+        rate = p.accel_normal_max_mps2 / max(speed, p.speed_min_mps, 0.5)
         steps = np.arange(1, self._n_p + 1, dtype=np.float64)
         turn = float(wrap_angle(goal_heading - heading))
         reach = steps * rate * p.sample_period_s
@@ -411,6 +420,9 @@ class TrackingMpc:
         """
         p = self.params
         n_c, n_p, k_max = self._n_c, self._n_p, self._k
+        if not _finite_inputs(position, speed, heading, reference, desired_heading, threats):
+            # Never hand a solver NaN: it would poison its warm start for later ticks.
+            return self._fallback_solution(heading)
         n_f = self._speed_facets.shape[0]
         velocity = speed * np.array([math.cos(heading), math.sin(heading)])
         free_pos, free_vel = self.model.free_response(position, velocity)
@@ -478,7 +490,10 @@ class TrackingMpc:
 
         constraints = self._assemble(heading, facets, r1_normals, r2_normals)
         result = self._backend.solve(q, constraints, lower, upper, self._var_lower, self._var_upper)
-        z = result.z if result.z is not None else self._fallback_z()
+        if result.status is SolveStatus.FAILED or result.z is None:
+            self._backend.forget()
+            return self._fallback_solution(heading, result)
+        z = result.z
         ux, uy = z[self._col_ax : self._col_ax + n_c], z[self._col_ay : self._col_ay + n_c]
         pred_pos = free_pos + np.column_stack((sp @ ux, sp @ uy))
         pred_vel = free_vel + np.column_stack((sv @ ux, sv @ uy))
@@ -501,6 +516,33 @@ class TrackingMpc:
             active_threats=len(used),
         )
 
+    def _fallback_solution(self, heading: float, result: QpResult | None = None) -> MpcSolution:
+        """The defined fallback: fly on the previous plan shifted by one move (or hold speed and
+        heading without one); flagged FAILED so callers count it."""
+        z = self._fallback_z()
+        self._previous_z = z
+        accel = np.array([z[self._col_ax], z[self._col_ay]])
+        if math.isfinite(heading):
+            p = self.params
+            accel = clip_to_accel_limits(
+                accel, heading, p, p.accel_normal_min_mps2, p.accel_normal_max_mps2
+            )
+        else:
+            accel = np.zeros(2)
+        unknown = np.full((self._n_p, 2), np.nan)
+        return MpcSolution(
+            accel=accel,
+            predicted_positions=unknown,
+            predicted_velocities=unknown.copy(),
+            status=SolveStatus.FAILED,
+            iterations=result.iterations if result else 0,
+            solver_ms=result.solver_ms if result else 0.0,
+            max_collision_slack=0.0,
+            max_lookahead_slack=0.0,
+            max_speed_slack=0.0,
+            active_threats=0,
+        )
+
     def _fallback_z(self) -> FloatArray:
         """The rest of the previous plan shifted by one move, or no acceleration at all."""
         z = np.zeros(self._n_var)
@@ -510,6 +552,21 @@ class TrackingMpc:
                 prev = self._previous_z[col : col + n_c]
                 z[col : col + n_c] = np.concatenate((prev[1:], prev[-1:]))
         return z
+
+
+def _finite_inputs(
+    position: FloatArray,
+    speed: float,
+    heading: float,
+    reference: FloatArray,
+    desired_heading: float,
+    threats: list[Threat],
+) -> bool:
+    scalars = (speed, heading, desired_heading, *(t.radius for t in threats))
+    arrays = (position, reference, *(t.centres for t in threats))
+    return all(math.isfinite(v) for v in scalars) and all(
+        bool(np.isfinite(a).all()) for a in arrays
+    )
 
 
 def clip_to_accel_limits(

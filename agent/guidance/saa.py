@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import Delaunay, QhullError
+from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from agent.guidance.geometry import segment_circle_distance
 
@@ -79,9 +79,9 @@ def _arcs_of_distinct(points: FloatArray) -> IntArray:
     if n == 2:
         return np.array([[0, 1]], dtype=np.int64)
     centred = points - points.mean(axis=0)
-    singular = np.linalg.svd(centred, compute_uv=False)
+    _, singular, axes = np.linalg.svd(centred, full_matrices=False)
     if singular[-1] <= 1e-9 * max(singular[0], 1.0):
-        order = np.argsort(centred @ np.linalg.svd(centred)[2][0])
+        order = np.argsort(centred @ axes[0])
         return _pairs(order[:-1], order[1:])
     try:
         simplices = Delaunay(points).simplices
@@ -97,11 +97,11 @@ def delaunay_arcs(positions: FloatArray) -> IntArray:
     positions = np.asarray(positions, dtype=np.float64)
     if positions.shape[0] < 2:
         return np.empty((0, 2), dtype=np.int64)
-    keys = np.round(positions / COINCIDENT_TOLERANCE_M).astype(np.int64)
-    _, representative, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    distinct_arcs = _arcs_of_distinct(positions[representative])
-    members = [np.flatnonzero(inverse == u) for u in range(representative.shape[0])]
+    # Points closer than the tolerance (chained) form one group, triangulated once.
+    close = np.array(sorted(cKDTree(positions).query_pairs(COINCIDENT_TOLERANCE_M)), dtype=np.int64)
+    group_of = subswarms(positions.shape[0], close.reshape(-1, 2))
+    members = [np.flatnonzero(group_of == g) for g in range(int(group_of.max()) + 1)]
+    distinct_arcs = _arcs_of_distinct(positions[[group[0] for group in members]])
     a_parts: list[IntArray] = []
     b_parts: list[IntArray] = []
     for u, v in distinct_arcs:

@@ -1,0 +1,262 @@
+"""Swarm guidance (section 4): the neighbour field of eq. 5 with its documented sign correction,
+the ahead/behind operator (eq. 6), the desired heading and speed (eqs. 7-9) and the reference
+trajectory (eq. 14)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from numpy.typing import NDArray
+
+from agent.guidance.geometry import wrap_angle
+from agent.guidance.params import GuidanceParams
+from agent.guidance.sga import (
+    GuidanceDemand,
+    ahead_of,
+    guidance_demand,
+    neighbour_field,
+    reference_trajectory,
+)
+
+FloatArray = NDArray[np.float64]
+
+PROPERTY = settings(derandomize=True, max_examples=200, deadline=None)
+PARAMS = GuidanceParams()
+D_BAR = PARAMS.desired_distance_m
+ORIGIN = np.zeros(2)
+FAR_EAST = np.array([10_000.0, 0.0])
+
+coordinate = st.floats(-300.0, 300.0, allow_nan=False)
+point = st.tuples(coordinate, coordinate).map(lambda p: np.array(p, dtype=np.float64))
+angle = st.floats(-math.pi, math.pi, allow_nan=False)
+
+
+def polar(distance: float, bearing: float) -> FloatArray:
+    return distance * np.array([math.cos(bearing), math.sin(bearing)])
+
+
+# ---------------------------------------------------------------- eq. 5
+
+
+@PROPERTY
+@given(own=point, other=point)
+def test_gamma_repulsive_inside_attractive_outside(own: FloatArray, other: FloatArray) -> None:
+    offset = other - own
+    distance = float(np.linalg.norm(offset))
+    assume(distance > 1e-3)
+    gamma = neighbour_field(own, other[None, :], PARAMS)[0]
+    e = offset / distance
+    # Along the line of centres.
+    assert abs(gamma[0] * e[1] - gamma[1] * e[0]) <= 1e-9 * (1.0 + np.linalg.norm(gamma))
+    along = float(gamma @ e)
+    if distance < D_BAR:
+        assert along < 0.0  # away from j
+        assert along == pytest.approx(-PARAMS.k_repulsive * (D_BAR / distance - 1.0))
+    elif distance > D_BAR:
+        assert along > 0.0  # towards j
+        assert along == pytest.approx(PARAMS.k_attractive * (distance / D_BAR - 1.0))
+
+
+@pytest.mark.parametrize("bearing", np.linspace(-np.pi, np.pi, 9))
+def test_gamma_vanishes_at_the_desired_distance_and_is_continuous(bearing: float) -> None:
+    at = neighbour_field(ORIGIN, polar(D_BAR, bearing)[None], PARAMS)[0]
+    np.testing.assert_allclose(at, 0.0, atol=1e-12)
+    inside = neighbour_field(ORIGIN, polar(D_BAR - 1e-6, bearing)[None], PARAMS)[0]
+    outside = neighbour_field(ORIGIN, polar(D_BAR + 1e-6, bearing)[None], PARAMS)[0]
+    assert np.linalg.norm(inside) < 1e-6 and np.linalg.norm(outside) < 1e-6
+
+
+def test_gamma_uses_k1_and_k2_separately() -> None:
+    params = GuidanceParams(k_repulsive=2.0, k_attractive=7.0)
+    near = neighbour_field(ORIGIN, np.array([[20.0, 0.0]]), params)[0]
+    far = neighbour_field(ORIGIN, np.array([[80.0, 0.0]]), params)[0]
+    np.testing.assert_allclose(near, [-2.0 * (40.0 / 20.0 - 1.0), 0.0])
+    np.testing.assert_allclose(far, [7.0 * (80.0 / 40.0 - 1.0), 0.0])
+
+
+def test_gamma_of_a_coincident_neighbour_is_finite() -> None:
+    gamma = neighbour_field(np.array([5.0, 5.0]), np.array([[5.0, 5.0]]), PARAMS)
+    assert np.all(np.isfinite(gamma))
+    assert np.linalg.norm(gamma) > 0.0  # they still get pushed apart
+
+
+def test_gamma_of_several_neighbours_row_by_row() -> None:
+    others = np.array([[10.0, 0.0], [0.0, 80.0], [-40.0, 0.0]])
+    gamma = neighbour_field(ORIGIN, others, PARAMS)
+    assert gamma.shape == (3, 2)
+    for row, other in enumerate(others):
+        np.testing.assert_allclose(gamma[row], neighbour_field(ORIGIN, other[None], PARAMS)[0])
+
+
+# ---------------------------------------------------------------- eq. 6
+
+
+@PROPERTY
+@given(own=point, other=point, heading=angle)
+def test_ahead_operator_is_the_half_plane_in_front(
+    own: FloatArray, other: FloatArray, heading: float
+) -> None:
+    offset = other - own
+    assume(np.linalg.norm(offset) > 1e-3)
+    forward = float(offset @ np.array([math.cos(heading), math.sin(heading)]))
+    assume(abs(forward) > 1e-6 * np.linalg.norm(offset))  # away from the exact beam
+    ahead = bool(ahead_of(own, heading, other[None, :])[0])
+    assert ahead == (forward > 0.0)
+    # Turning round swaps ahead and behind.
+    assert bool(ahead_of(own, heading + math.pi, other[None, :])[0]) == (not ahead)
+
+
+def test_ahead_operator_across_the_wrap() -> None:
+    # Heading just below +pi, neighbour at bearing just above -pi: 0.02 rad apart, ahead.
+    heading = math.pi - 0.01
+    other = polar(50.0, -math.pi + 0.01)
+    assert ahead_of(ORIGIN, heading, other[None])[0]
+    assert not ahead_of(ORIGIN, 0.0, other[None])[0]
+
+
+# ---------------------------------------------------------------- eqs. 7-9
+
+
+def test_no_neighbours_heads_for_the_target_at_cruise_speed() -> None:
+    target = np.array([300.0, 400.0])
+    demand = guidance_demand(np.array([0.0, 0.0]), 2.5, np.zeros((0, 2)), target, PARAMS)
+    assert demand.heading == pytest.approx(math.atan2(400.0, 300.0))
+    assert demand.speed == pytest.approx(PARAMS.cruise_speed_mps)
+
+
+@PROPERTY
+@given(own=point, target=point, heading=angle)
+def test_no_neighbours_heading_points_at_any_target(
+    own: FloatArray, target: FloatArray, heading: float
+) -> None:
+    assume(np.linalg.norm(target - own) > 1e-3)
+    demand = guidance_demand(own, heading, np.zeros((0, 2)), target, PARAMS)
+    bearing = math.atan2(target[1] - own[1], target[0] - own[0])
+    assert abs(float(wrap_angle(demand.heading - bearing))) < 1e-9
+    assert -math.pi <= demand.heading < math.pi
+    assert demand.speed == PARAMS.cruise_speed_mps
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+@pytest.mark.parametrize("distance", [10.0, 25.0, 39.0])
+def test_heading_turns_away_from_a_neighbour_ahead_too_close(side: float, distance: float) -> None:
+    """A neighbour ahead on the left (side=+1) turns the heading right, and vice versa."""
+    neighbour = polar(distance, side * math.radians(40.0))
+    demand = guidance_demand(ORIGIN, 0.0, neighbour[None], FAR_EAST, PARAMS)
+    target_bearing = 0.0
+    turn = float(wrap_angle(demand.heading - target_bearing))
+    assert side * turn < 0.0
+    # And the demanded direction has a component away from the neighbour... once the field
+    # outweighs the target pull.
+    repulsion = PARAMS.k_repulsive * (D_BAR / distance - 1.0)
+    if repulsion > PARAMS.k_target:
+        assert float(np.array([math.cos(demand.heading), math.sin(demand.heading)]) @ neighbour) < 0
+
+
+def test_neighbour_behind_does_not_steer_but_counts_in_the_average() -> None:
+    """Eq. 7: only neighbours ahead add their field, but card(Q) counts all visible ones."""
+    ahead = polar(20.0, math.radians(60.0))
+    behind = polar(20.0, math.radians(150.0))
+    alone = guidance_demand(ORIGIN, 0.0, ahead[None], FAR_EAST, PARAMS)
+    both = guidance_demand(ORIGIN, 0.0, np.vstack((ahead, behind)), FAR_EAST, PARAMS)
+    gamma = neighbour_field(ORIGIN, ahead[None], PARAMS)[0]
+    target_term = PARAMS.k_target * np.array([1.0, 0.0])
+    assert alone.heading == pytest.approx(math.atan2(*(gamma + target_term)[::-1]))
+    assert both.heading == pytest.approx(math.atan2(*(gamma / 2 + target_term)[::-1]))
+    only_behind = guidance_demand(ORIGIN, 0.0, behind[None], FAR_EAST, PARAMS)
+    assert only_behind.heading == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize(
+    ("bearing_deg", "distance", "faster"),
+    [
+        (0.0, 80.0, True),  # far ahead: catch up
+        (180.0, 80.0, False),  # far behind: wait
+        (0.0, 25.0, False),  # too close ahead: back off
+        (180.0, 25.0, True),  # too close behind: get away
+        (60.0, 60.0, True),
+        (-120.0, 60.0, False),
+    ],
+)
+def test_eq9_speed_correction(bearing_deg: float, distance: float, faster: bool) -> None:
+    params = GuidanceParams(k_speed=0.2)
+    neighbour = polar(distance, math.radians(bearing_deg))
+    demand = guidance_demand(ORIGIN, 0.0, neighbour[None], FAR_EAST, params)
+    magnitude = float(np.linalg.norm(neighbour_field(ORIGIN, neighbour[None], params)[0]))
+    expected = params.cruise_speed_mps + (1 if faster else -1) * params.k_speed * magnitude
+    expected = min(max(expected, params.speed_min_mps), params.speed_max_mps)
+    assert demand.speed == pytest.approx(expected)
+    assert (demand.speed > params.cruise_speed_mps) == faster
+
+
+def test_eq9_sums_without_averaging_and_clips_to_the_speed_limits() -> None:
+    params = GuidanceParams(k_speed=0.1)
+    far_ahead = np.array([[80.0, 0.0], [80.0, 10.0]])
+    demand = guidance_demand(ORIGIN, 0.0, far_ahead, FAR_EAST, params)
+    magnitudes = np.linalg.norm(neighbour_field(ORIGIN, far_ahead, params), axis=1)
+    assert demand.speed == pytest.approx(params.cruise_speed_mps + 0.1 * magnitudes.sum())
+    very_far = guidance_demand(ORIGIN, 0.0, np.array([[900.0, 0.0]]), FAR_EAST, PARAMS)
+    assert very_far.speed == PARAMS.speed_max_mps
+    very_far_behind = guidance_demand(ORIGIN, 0.0, np.array([[-900.0, 0.0]]), FAR_EAST, PARAMS)
+    assert very_far_behind.speed == PARAMS.speed_min_mps
+
+
+def test_neighbour_at_the_desired_distance_changes_nothing() -> None:
+    demand = guidance_demand(ORIGIN, 0.3, polar(D_BAR, 0.2)[None], FAR_EAST, PARAMS)
+    assert demand.heading == pytest.approx(0.0, abs=1e-12)
+    assert demand.speed == pytest.approx(PARAMS.cruise_speed_mps)
+
+
+def test_balanced_field_at_the_target_keeps_the_heading() -> None:
+    """Nothing pulls (no neighbour, sitting on the target): fly straight on."""
+    demand = guidance_demand(FAR_EAST, 1.0, np.zeros((0, 2)), FAR_EAST, PARAMS)
+    assert demand.heading == pytest.approx(1.0)
+    assert math.isfinite(demand.speed)
+
+
+@PROPERTY
+@given(
+    own=point,
+    heading=angle,
+    seed=st.integers(0, 2**32 - 1),
+    k=st.integers(0, 6),
+    target=point,
+)
+def test_demand_is_always_finite_and_within_limits(
+    own: FloatArray, heading: float, seed: int, k: int, target: FloatArray
+) -> None:
+    others = np.random.default_rng(seed).uniform(-300.0, 300.0, size=(k, 2))
+    demand = guidance_demand(own, heading, others, target, PARAMS)
+    assert math.isfinite(demand.heading) and -math.pi <= demand.heading < math.pi
+    assert PARAMS.speed_min_mps <= demand.speed <= PARAMS.speed_max_mps
+
+
+# ---------------------------------------------------------------- eq. 14
+
+
+@PROPERTY
+@given(
+    own=point,
+    heading=angle,
+    speed=st.floats(3.0, 10.0),
+    n_p=st.integers(2, 20),
+    dt=st.floats(0.05, 1.0),
+)
+def test_reference_trajectory_integrates_the_demanded_velocity(
+    own: FloatArray, heading: float, speed: float, n_p: int, dt: float
+) -> None:
+    params = GuidanceParams(horizon_steps=n_p, control_steps=min(5, n_p), sample_period_s=dt)
+    reference = reference_trajectory(own, GuidanceDemand(heading, speed), params)
+    assert reference.shape == (n_p + 1, 4)
+    velocity = speed * np.array([math.cos(heading), math.sin(heading)])
+    np.testing.assert_allclose(reference[0, :2], own)
+    np.testing.assert_allclose(reference[:, 2:], np.tile(velocity, (n_p + 1, 1)), atol=1e-12)
+    # Eq. 14 step by step: x(p+1) = x(p) + v(p) dt.
+    np.testing.assert_allclose(
+        np.diff(reference[:, :2], axis=0), dt * reference[:-1, 2:], rtol=1e-9, atol=1e-9
+    )
+    np.testing.assert_allclose(reference[-1, :2], own + n_p * dt * velocity, atol=1e-8)
