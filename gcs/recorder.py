@@ -121,31 +121,11 @@ def _vec(a: Any, n: int, dtype: type, fill: Any) -> NDArray[Any]:
     return out
 
 
-@dataclass(frozen=True)
-class _Frame:
-    """A copied, shape-checked SwarmFrame (the caller may reuse its arrays in place)."""
-
-    time_s: float
-    positions: FloatArray
-    speeds: FloatArray
-    headings: FloatArray
-    u_speed: FloatArray
-    u_heading: FloatArray
-    arcs: IntArray
-    arc_visible: BoolArray
-    subswarm: IntArray
-    predicted: FloatArray
-    solve_ms: FloatArray
-    slack_used: BoolArray
-    fallback: BoolArray
-    d_mean_m: float
-
-    @property
-    def n(self) -> int:
-        return int(self.positions.shape[0])
+def _n(frame: SwarmFrame) -> int:
+    return int(frame.positions.shape[0])
 
 
-def _sanitize(frame: SwarmFrame) -> _Frame:
+def _sanitize(frame: SwarmFrame) -> SwarmFrame:
     positions = np.array(frame.positions, dtype=np.float64).reshape(-1, 2)
     n = positions.shape[0]
     arcs = np.array(frame.arcs if frame.arcs is not None else [], dtype=np.int64).reshape(-1, 2)
@@ -156,7 +136,7 @@ def _sanitize(frame: SwarmFrame) -> _Frame:
         predicted = np.full((n, 0, 2), np.nan)  # missing or malformed: no predictions
     else:
         predicted = predicted.reshape(n, -1, 2)
-    return _Frame(
+    return SwarmFrame(
         time_s=float(frame.time_s),
         positions=positions,
         speeds=_vec(frame.speeds, n, np.float64, np.nan),
@@ -184,7 +164,7 @@ def _subswarm_colors(labels: IntArray) -> NDArray[np.uint8]:
     return SUBSWARM_COLORS[np.mod(labels, len(SUBSWARM_COLORS))]
 
 
-def _arc_segments(f: _Frame, visible: bool) -> list[FloatArray]:
+def _arc_segments(f: SwarmFrame, visible: bool) -> list[FloatArray]:
     sel = f.arcs[f.arc_visible == visible]
     return [f.positions[[i, j]] for i, j in sel]
 
@@ -258,7 +238,7 @@ class RunRecorder:
         self._ids: IntArray | None = None
         self._desired_distance = float("nan")
         self._aircraft_radius = 1.0
-        self._buffer: list[_Frame] = []
+        self._buffer: list[SwarmFrame] = []
         self._last_time = 0.0
         self._styled: set[str] = set()
         self._closed = False
@@ -485,13 +465,13 @@ class RunRecorder:
         except Exception:
             self._failed("send frames")
 
-    def _send_frames(self, frames: list[_Frame]) -> None:
+    def _send_frames(self, frames: list[SwarmFrame]) -> None:
         times = np.array([f.time_s for f in frames], dtype=np.float64)
         self._send_trace(frames, times)
         self._send_map(frames, times)
         self._send_series(frames, times)
 
-    def _send_trace(self, frames: list[_Frame], times: FloatArray) -> None:
+    def _send_trace(self, frames: list[SwarmFrame], times: FloatArray) -> None:
         cols: list[rr.ComponentColumn] = []
 
         def add(name: str, parts: list[NDArray[Any]], dtype: type) -> None:
@@ -512,11 +492,11 @@ class RunRecorder:
                 add(name, [getattr(f, name) for f in frames], dtype)
         self._send("trace/frame", times, cols)
 
-    def _send_map(self, frames: list[_Frame], times: FloatArray) -> None:
-        n = max(f.n for f in frames)
+    def _send_map(self, frames: list[SwarmFrame], times: FloatArray) -> None:
+        n = max(_n(f) for f in frames)
         ids = self._vehicle_ids(n)
         for i in range(n):
-            rows = [f for f in frames if f.n > i]
+            rows = [f for f in frames if _n(f) > i]
             # the swarm changed size within the batch: this vehicle skips the short ticks
             t = times if len(rows) == len(frames) else np.array([f.time_s for f in rows])
             pos = np.array([f.positions[i] for f in rows])
@@ -557,15 +537,15 @@ class RunRecorder:
                 list(rr.LineStrips2D.columns(strips=flat).partition([len(r) for r in segs])),
             )
 
-    def _send_series(self, frames: list[_Frame], times: FloatArray) -> None:
+    def _send_series(self, frames: list[SwarmFrame], times: FloatArray) -> None:
         def scalars(path: str, values: FloatArray, t: FloatArray = times) -> None:
             self._send(path, t, list(rr.Scalars.columns(scalars=values)))
 
         scalars("metrics/d_mean", np.array([f.d_mean_m for f in frames]))
         scalars("metrics/d_bar", np.full(len(frames), self._desired_distance))
-        n = max(f.n for f in frames)
+        n = max(_n(f) for f in frames)
         ids = self._vehicle_ids(n)
-        same_n = [f for f in frames if f.n == n]
+        same_n = [f for f in frames if _n(f) == n]
         t_n = np.array([f.time_s for f in same_n])
         per_vehicle: tuple[tuple[str, str], ...] = (
             ("controls/u_heading", "u_heading"),

@@ -4,6 +4,7 @@ trajectory (eq. 14)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -16,7 +17,7 @@ from agent.guidance.geometry import wrap_angle
 from agent.guidance.params import GuidanceParams
 from agent.guidance.sga import (
     GuidanceDemand,
-    ahead_of,
+    ahead_weight,
     guidance_demand,
     neighbour_field,
     reference_trajectory,
@@ -104,18 +105,33 @@ def test_ahead_operator_is_the_half_plane_in_front(
     assume(np.linalg.norm(offset) > 1e-3)
     forward = float(offset @ np.array([math.cos(heading), math.sin(heading)]))
     assume(abs(forward) > 1e-6 * np.linalg.norm(offset))  # away from the exact beam
-    ahead = bool(ahead_of(own, heading, other[None, :])[0])
+    ahead = bool(ahead_weight(own, heading, other[None, :])[0])
     assert ahead == (forward > 0.0)
     # Turning round swaps ahead and behind.
-    assert bool(ahead_of(own, heading + math.pi, other[None, :])[0]) == (not ahead)
+    assert bool(ahead_weight(own, heading + math.pi, other[None, :])[0]) == (not ahead)
+
+
+@pytest.mark.parametrize("blend_deg", [5.0, 20.0, 45.0])
+def test_blended_ahead_operator_ramps_only_around_the_beam(blend_deg: float) -> None:
+    blend = math.radians(blend_deg)
+    bearings = np.linspace(-math.pi, math.pi, 721)
+    others = np.column_stack((np.cos(bearings), np.sin(bearings))) * 40.0
+    weight = ahead_weight(ORIGIN, 0.0, others, blend)
+    step = ahead_weight(ORIGIN, 0.0, others)
+    far_from_beam = np.abs(np.abs(bearings) - math.pi / 2) > blend
+    assert np.array_equal(weight[far_from_beam], step[far_from_beam])
+    assert np.all((weight >= 0.0) & (weight <= 1.0))
+    # Continuous: neighbouring bearings never jump by more than the ramp's slope allows.
+    assert np.max(np.abs(np.diff(weight))) <= (bearings[1] - bearings[0]) / (2 * blend) + 1e-9
+    assert ahead_weight(ORIGIN, 0.0, polar(40.0, math.pi / 2)[None], blend)[0] == pytest.approx(0.5)
 
 
 def test_ahead_operator_across_the_wrap() -> None:
     # Heading just below +pi, neighbour at bearing just above -pi: 0.02 rad apart, ahead.
     heading = math.pi - 0.01
     other = polar(50.0, -math.pi + 0.01)
-    assert ahead_of(ORIGIN, heading, other[None])[0]
-    assert not ahead_of(ORIGIN, 0.0, other[None])[0]
+    assert ahead_weight(ORIGIN, heading, other[None])[0]
+    assert not ahead_weight(ORIGIN, 0.0, other[None])[0]
 
 
 # ---------------------------------------------------------------- eqs. 7-9
@@ -158,17 +174,29 @@ def test_heading_turns_away_from_a_neighbour_ahead_too_close(side: float, distan
 
 
 def test_neighbour_behind_does_not_steer_but_counts_in_the_average() -> None:
-    """Eq. 7: only neighbours ahead add their field, but card(Q) counts all visible ones."""
+    """Eq. 7 with the paper's step operator: only neighbours ahead add their field, but card(Q)
+    counts all visible ones."""
+    params = dataclasses.replace(PARAMS, ahead_blend_deg=0.0)
     ahead = polar(20.0, math.radians(60.0))
     behind = polar(20.0, math.radians(150.0))
-    alone = guidance_demand(ORIGIN, 0.0, ahead[None], FAR_EAST, PARAMS)
-    both = guidance_demand(ORIGIN, 0.0, np.vstack((ahead, behind)), FAR_EAST, PARAMS)
-    gamma = neighbour_field(ORIGIN, ahead[None], PARAMS)[0]
-    target_term = PARAMS.k_target * np.array([1.0, 0.0])
+    alone = guidance_demand(ORIGIN, 0.0, ahead[None], FAR_EAST, params)
+    both = guidance_demand(ORIGIN, 0.0, np.vstack((ahead, behind)), FAR_EAST, params)
+    gamma = neighbour_field(ORIGIN, ahead[None], params)[0]
+    target_term = params.k_target * np.array([1.0, 0.0])
     assert alone.heading == pytest.approx(math.atan2(*(gamma + target_term)[::-1]))
     assert both.heading == pytest.approx(math.atan2(*(gamma / 2 + target_term)[::-1]))
-    only_behind = guidance_demand(ORIGIN, 0.0, behind[None], FAR_EAST, PARAMS)
+    only_behind = guidance_demand(ORIGIN, 0.0, behind[None], FAR_EAST, params)
     assert only_behind.heading == pytest.approx(0.0)
+
+
+def test_blended_operator_weighs_a_neighbour_by_how_far_ahead_it_is() -> None:
+    """The default ramp (90 deg): a neighbour at bearing b off the heading weighs 1 - |b|/pi."""
+    assert PARAMS.ahead_blend_deg == 90.0
+    behind = polar(20.0, math.radians(150.0))
+    gamma = neighbour_field(ORIGIN, behind[None], PARAMS)[0]
+    demand = guidance_demand(ORIGIN, 0.0, behind[None], FAR_EAST, PARAMS)
+    expected = (1.0 - 150.0 / 180.0) * gamma + PARAMS.k_target * np.array([1.0, 0.0])
+    assert demand.heading == pytest.approx(math.atan2(expected[1], expected[0]))
 
 
 @pytest.mark.parametrize(
@@ -183,7 +211,7 @@ def test_neighbour_behind_does_not_steer_but_counts_in_the_average() -> None:
     ],
 )
 def test_eq9_speed_correction(bearing_deg: float, distance: float, faster: bool) -> None:
-    params = GuidanceParams(k_speed=0.2)
+    params = GuidanceParams(k_speed=0.2, ahead_blend_deg=0.0)  # the paper's step operator
     neighbour = polar(distance, math.radians(bearing_deg))
     demand = guidance_demand(ORIGIN, 0.0, neighbour[None], FAR_EAST, params)
     magnitude = float(np.linalg.norm(neighbour_field(ORIGIN, neighbour[None], params)[0]))
@@ -191,10 +219,13 @@ def test_eq9_speed_correction(bearing_deg: float, distance: float, faster: bool)
     expected = min(max(expected, params.speed_min_mps), params.speed_max_mps)
     assert demand.speed == pytest.approx(expected)
     assert (demand.speed > params.cruise_speed_mps) == faster
+    # The default ramp keeps the direction of the correction, scaled by 2 Xi - 1.
+    blended = guidance_demand(ORIGIN, 0.0, neighbour[None], FAR_EAST, GuidanceParams(k_speed=0.2))
+    assert (blended.speed > params.cruise_speed_mps) == faster
 
 
 def test_eq9_sums_without_averaging_and_clips_to_the_speed_limits() -> None:
-    params = GuidanceParams(k_speed=0.1)
+    params = GuidanceParams(k_speed=0.1, ahead_blend_deg=0.0)
     far_ahead = np.array([[80.0, 0.0], [80.0, 10.0]])
     demand = guidance_demand(ORIGIN, 0.0, far_ahead, FAR_EAST, params)
     magnitudes = np.linalg.norm(neighbour_field(ORIGIN, far_ahead, params), axis=1)

@@ -110,6 +110,19 @@ def polygon_normals(sides: int) -> FloatArray:
 
 
 @dataclass(frozen=True)
+class QpData:
+    """One tick's QP: min 1/2 z'Hz + q'z  s.t.  lower <= A z <= upper, var_lower <= z <= var_upper
+    (H is fixed at set-up)."""
+
+    q: FloatArray
+    constraints: FloatArray
+    lower: FloatArray
+    upper: FloatArray
+    var_lower: FloatArray
+    var_upper: FloatArray
+
+
+@dataclass(frozen=True)
 class QpResult:
     z: FloatArray | None
     status: SolveStatus
@@ -151,20 +164,12 @@ class OsqpBackend:
         self._n_var = n_var
         self._n_rows = n_row + n_var
 
-    def solve(
-        self,
-        q: FloatArray,
-        constraints: FloatArray,
-        lower: FloatArray,
-        upper: FloatArray,
-        var_lower: FloatArray,
-        var_upper: FloatArray,
-    ) -> QpResult:
-        stacked = np.vstack((constraints, np.eye(self._n_var)))
+    def solve(self, qp: QpData) -> QpResult:
+        stacked = np.vstack((qp.constraints, np.eye(self._n_var)))
         self._solver.update(
-            q=q,
-            l=np.concatenate((lower, var_lower)),
-            u=np.concatenate((upper, var_upper)),
+            q=qp.q,
+            l=np.concatenate((qp.lower, qp.var_lower)),
+            u=np.concatenate((qp.upper, qp.var_upper)),
             Ax=stacked[self._rows, self._cols],
         )
         result = self._solver.solve(raise_error=False)
@@ -208,25 +213,17 @@ class DaqpBackend:
         # A tick must end within its period: past it the fallback command flies (0: no limit).
         self._time_limit = params.sample_period_s if bool(binary.any()) else 0.0
 
-    def solve(
-        self,
-        q: FloatArray,
-        constraints: FloatArray,
-        lower: FloatArray,
-        upper: FloatArray,
-        var_lower: FloatArray,
-        var_upper: FloatArray,
-    ) -> QpResult:
-        n_var = q.shape[0]
-        sense = np.zeros(n_var + constraints.shape[0], dtype=np.int32)
+    def solve(self, qp: QpData) -> QpResult:
+        n_var = qp.q.shape[0]
+        sense = np.zeros(n_var + qp.constraints.shape[0], dtype=np.int32)
         sense[:n_var][self._binary] = 16  # DAQP: one of the two bounds holds with equality
-        sense[n_var:][lower == upper] = 5  # equality rows
-        bupper = np.clip(np.concatenate((var_upper, upper)), -DAQP_INFINITY, DAQP_INFINITY)
-        blower = np.clip(np.concatenate((var_lower, lower)), -DAQP_INFINITY, DAQP_INFINITY)
+        sense[n_var:][qp.lower == qp.upper] = 5  # equality rows
+        bupper = np.clip(np.concatenate((qp.var_upper, qp.upper)), -DAQP_INFINITY, DAQP_INFINITY)
+        blower = np.clip(np.concatenate((qp.var_lower, qp.lower)), -DAQP_INFINITY, DAQP_INFINITY)
         z, _, exitflag, info = daqp.solve(
             self._hessian,
-            q,
-            np.ascontiguousarray(constraints),
+            qp.q,
+            np.ascontiguousarray(qp.constraints),
             bupper,
             blower,
             sense,
@@ -489,7 +486,9 @@ class TrackingMpc:
             )
 
         constraints = self._assemble(heading, facets, r1_normals, r2_normals)
-        result = self._backend.solve(q, constraints, lower, upper, self._var_lower, self._var_upper)
+        result = self._backend.solve(
+            QpData(q, constraints, lower, upper, self._var_lower, self._var_upper)
+        )
         if result.status is SolveStatus.FAILED or result.z is None:
             self._backend.forget()
             return self._fallback_solution(heading, result)

@@ -66,6 +66,9 @@ class GuidanceParams:
     """k_Target of eq. 7: pull towards the target; small beside k_1 or the swarm shrinks."""
     k_speed: float = 0.5
     """k_V of eq. 9: speed correction from neighbours ahead and behind."""
+    ahead_blend_deg: float = 90.0
+    """Half-width of the ramp that smooths the ahead/behind operator of eq. 6 around the beam;
+    0 is the paper's step (which makes a neighbour abeam flip the demand every tick)."""
     turn_radius_min_m: float = 0.0
     """Minimum turn radius r_i of eq. 20; 0 disables it (a multicopter can turn in place)."""
     speed_polygon_sides: int = 8
@@ -121,6 +124,7 @@ class GuidanceParams:
             "lookahead_slack_weight",
             "speed_slack_weight",
             "slack_quadratic_weight",
+            "ahead_blend_deg",
         )
         for name in non_negative:
             _require(getattr(self, name) >= 0.0, name, "must not be negative")
@@ -154,6 +158,7 @@ class GuidanceParams:
             "must lie within (0, 180]",
         )
         _require(self.max_threats >= 1, "max_threats", "must be at least 1")
+        _require(self.ahead_blend_deg <= 90.0, "ahead_blend_deg", "must be at most 90")
         _require(self.solver_max_iter >= 10, "solver_max_iter", "must be at least 10")
         _require(all(w > 0 for w in self.q_weights), "q_weights", "must all be positive")
         _require(all(w > 0 for w in self.r_weights), "r_weights", "must all be positive")

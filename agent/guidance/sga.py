@@ -56,13 +56,25 @@ def neighbour_field(
     return np.asarray(magnitude[:, None] * toward, dtype=np.float64)
 
 
-def ahead_of(
-    own_position: FloatArray, own_heading: float, neighbour_positions: FloatArray
-) -> BoolArray:
-    """Xi_ij of eq. 6: True where the neighbour's bearing is within 90 deg of the heading."""
+def ahead_weight(
+    own_position: FloatArray,
+    own_heading: float,
+    neighbour_positions: FloatArray,
+    blend: float = 0.0,
+) -> FloatArray:
+    """Xi_ij of eq. 6: 1 where the neighbour's bearing is within 90 deg of the heading, else 0.
+
+    With blend > 0 (radians) the step becomes a ramp over 90 deg +- blend. The step makes the
+    field discontinuous: a neighbour abeam flips between ahead and behind as the heading moves a
+    few degrees, which flips the demanded heading tick after tick (a limit cycle at the minimum
+    speed); the ramp removes it and equals the paper's operator away from the beam.
+    """
     offset = neighbour_positions - own_position[None, :]
     bearing = np.arctan2(offset[:, 1], offset[:, 0])
-    return np.asarray(np.abs(wrap_angle(bearing - own_heading)) <= np.pi / 2)
+    off_heading = np.abs(wrap_angle(bearing - own_heading))
+    if blend <= 0.0:
+        return np.asarray(off_heading <= np.pi / 2, dtype=np.float64)
+    return np.asarray(np.clip((np.pi / 2 + blend - off_heading) / (2.0 * blend), 0.0, 1.0))
 
 
 def guidance_demand(
@@ -75,9 +87,11 @@ def guidance_demand(
     """Eqs. 5-9 for one vehicle given its visible neighbours' positions (K, 2), K may be 0."""
     neighbour_positions = np.asarray(neighbour_positions, dtype=np.float64).reshape(-1, 2)
     gamma = neighbour_field(own_position, neighbour_positions, params)
-    ahead = ahead_of(own_position, own_heading, neighbour_positions)
+    ahead = ahead_weight(
+        own_position, own_heading, neighbour_positions, np.radians(params.ahead_blend_deg)
+    )
     count = neighbour_positions.shape[0]
-    swarm_term = (gamma[ahead].sum(axis=0) / count) if count else np.zeros(2)
+    swarm_term = (ahead @ gamma / count) if count else np.zeros(2)
     target_term = params.k_target * unit(target - own_position, np.zeros(2))
     direction = swarm_term + target_term  # Gamma_i, eq. 7
     if np.linalg.norm(direction) > 1e-9:
@@ -85,7 +99,7 @@ def guidance_demand(
     else:
         heading = float(own_heading)  # nothing pulls: keep flying straight
     distance = np.linalg.norm(neighbour_positions - own_position[None, :], axis=1)
-    sign_ahead = np.where(ahead, 1.0, -1.0)  # 2 Xi - 1
+    sign_ahead = 2.0 * ahead - 1.0
     speed_terms = sign_ahead * np.sign(distance - params.desired_distance_m)
     speed_terms = speed_terms * np.linalg.norm(gamma, axis=1)
     speed = params.cruise_speed_mps + params.k_speed * float(speed_terms.sum())
