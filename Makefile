@@ -35,6 +35,7 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/bench_mpc.py
 	$(PY) benchmarks/bench_scenarios.py
+	$(PY) benchmarks/bench_sitl.py
 
 clean:
 	rm -rf $(VENV) runs .mypy_cache .pytest_cache .ruff_cache

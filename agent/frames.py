@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import pymap3d
 
+from agent.guidance.geometry import wrap_angle
+
 
 @dataclass(frozen=True)
 class GeoPoint:
@@ -34,8 +36,8 @@ class GeoPoint:
 
 
 def wrap_pi(angle: float) -> float:
-    """Wrap an angle into [-pi, pi)."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+    """Wrap an angle into [-pi, pi) (scalar form of the guidance core's wrap_angle)."""
+    return float(wrap_angle(angle))
 
 
 # --- local vectors: ENU (mission) <-> NED (MAVLink). The map is its own inverse. ---------------
@@ -49,6 +51,18 @@ def enu_to_ned(east: float, north: float, up: float) -> tuple[float, float, floa
 def ned_to_enu(north: float, east: float, down: float) -> tuple[float, float, float]:
     """MAVLink NED vector (position or velocity) -> mission ENU (east, north, up)."""
     return east, north, -down
+
+
+def body_to_ned(forward: float, right: float, yaw: float) -> tuple[float, float]:
+    """Body-frame horizontal vector (x forward, y right) -> NED (north, east) at this yaw."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return c * forward - s * right, s * forward + c * right
+
+
+def ned_to_body(north: float, east: float, yaw: float) -> tuple[float, float]:
+    """NED (north, east) -> body frame (forward, right) at this yaw: body_to_ned's inverse."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return c * north + s * east, -s * north + c * east
 
 
 # --- heading ----------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ import argparse
 import logging
 import math
 import signal
+import socket
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -38,6 +39,11 @@ def parse_home(text: str) -> frames.GeoPoint:
         raise CliError(f"--home {text!r}: {exc}") from exc
 
 
+MAX_OFFSET_M = 100_000.0
+"""Largest east/north offset of a vehicle from --home: one local tangent plane, far from any
+limit of the MAVLink integer fields."""
+
+
 def parse_out(text: str) -> tuple[str, int]:
     body = text.removeprefix("udp:").removeprefix("udpout:")
     host, sep, port_text = body.rpartition(":")
@@ -47,7 +53,13 @@ def parse_out(text: str) -> tuple[str, int]:
         port = -1
     if not sep or not host or not 0 < port < 65536:
         raise CliError(f"--out wants udp:HOST:PORT, got {text!r}")
-    return host, port
+    # Resolve once here: a host name handed to sendto would be looked up on every packet.
+    try:
+        infos = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except OSError as exc:
+        raise CliError(f"--out {text!r}: cannot resolve {host!r}: {exc}") from exc
+    address = infos[0][4]
+    return str(address[0]), int(address[1])
 
 
 def grid_offsets(n: int, spacing_m: float) -> list[tuple[float, float]]:
@@ -73,6 +85,11 @@ def read_positions(path: Path, n: int) -> list[tuple[float, float]]:
             raise CliError(f"--positions {path}:{number}: want EAST,NORTH metres") from exc
         if len(body) > 3 or not math.isfinite(east) or not math.isfinite(north):
             raise CliError(f"--positions {path}:{number}: want EAST,NORTH metres")
+        if max(abs(east), abs(north)) > MAX_OFFSET_M:
+            raise CliError(
+                f"--positions {path}:{number}: offsets beyond {MAX_OFFSET_M:.0f} m of --home "
+                "are not a local swarm"
+            )
         offsets.append((east, north))
     if len(offsets) < n:
         raise CliError(f"--positions {path} has {len(offsets)} positions for --n {n}")
@@ -123,7 +140,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     if args.positions is not None:
         offsets = read_positions(args.positions, args.n)
     else:
-        if not (math.isfinite(args.spacing) and args.spacing >= 0.0):
+        if not (math.isfinite(args.spacing) and 0.0 <= args.spacing <= MAX_OFFSET_M / 16):
             raise CliError("--spacing must be a non-negative number of metres")
         offsets = grid_offsets(args.n, args.spacing)
     rng = np.random.default_rng(args.seed) if args.seed is not None else None

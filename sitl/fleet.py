@@ -152,7 +152,10 @@ class FleetCore:
         rows: list[CommandRow] = []
         for i, vehicle in enumerate(self.vehicles):
             try:
-                rows.append(vehicle.control(self.snapshot(i), self.now_s))
+                row = vehicle.control(self.snapshot(i), self.now_s)
+                if len(row) != len(_IDLE_ROW):
+                    raise ValueError(f"command row of length {len(row)}")
+                rows.append(row)
             except Exception:
                 self._fault(i, "control")
                 rows.append(_IDLE_ROW)
@@ -174,10 +177,17 @@ class FleetCore:
         for i, vehicle in enumerate(self.vehicles):
             try:
                 msgs: list[Message] = vehicle.telemetry(self.snapshot(i), self.now_s)
-                out.append([self.codecs[i].encode(m) for m in msgs])
             except Exception:
                 self._fault(i, "telemetry")
                 out.append([])
+                continue
+            encoded: list[bytes] = []
+            for message in msgs:
+                try:  # one unencodable field must not silence the rest of the stream
+                    encoded.append(self.codecs[i].encode(message))
+                except Exception:
+                    self._fault(i, "encode")
+            out.append(encoded)
         return out
 
     def _contain(self, new: dynamics.FleetState) -> dynamics.FleetState:
@@ -299,7 +309,7 @@ class FleetServer:
         core = self.core
         speedup = core.config.speedup
         wall0 = self.clock() - core.now_s / speedup
-        self._stop = False
+        # _stop is not cleared here: a signal that came before run() must still end it.
         while not self._stop:
             wall = self.clock()
             sim_target = (wall - wall0) * speedup

@@ -444,7 +444,7 @@ class Vehicle:
                     return int(FAILED)
                 self._disarm("Disarmed by command")
                 return int(ACCEPTED)
-            return int(DENIED)
+            return int(UNSUPPORTED)  # ArduPilot's answer to a param1 other than 0 or 1
         if command == c.MAV_CMD_NAV_TAKEOFF:
             return self._takeoff(p[6], frame, snap)
         if command == c.MAV_CMD_DO_SET_MODE:
@@ -462,7 +462,10 @@ class Vehicle:
         if command == c.MAV_CMD_GET_MESSAGE_INTERVAL:
             mid = int(p[0]) if _finite(p[0]) else -1
             if mid not in self._intervals:
-                return int(DENIED)
+                # As ArduPilot: FAILED, and the interval reported as 0 (not available).
+                if 0 <= mid < 2**24:
+                    out.to_sender.append(dialect.MAVLink_message_interval_message(mid, 0))
+                return int(FAILED)
             interval = self._intervals[mid]
             us = -1 if interval is None else int(interval * 1e6)
             out.to_sender.append(dialect.MAVLink_message_interval_message(mid, us))
@@ -480,7 +483,7 @@ class Vehicle:
     def _send_now(self, mid: int, snap: Snapshot, now_s: float, out: Outbox) -> int:
         builder = telemetry.BUILDERS.get(mid)
         if builder is None:
-            return int(DENIED)
+            return int(FAILED)  # ArduPilot: a message it cannot send is FAILED
         reply = builder(self.status(snap, now_s), snap, now_s)
         if reply is None:
             return int(FAILED)
@@ -491,7 +494,12 @@ class Vehicle:
         if not _finite(msg_id, interval_us):
             return int(DENIED)
         mid = int(msg_id)
-        if mid not in self._intervals or interval_us > MAX_INTERVAL_US:
+        if mid not in self._intervals:
+            return int(FAILED)  # as ArduPilot for a message it does not stream
+        if interval_us > MAX_INTERVAL_US:
+            return int(DENIED)
+        if interval_us < 0 and mid == dialect.MAVLINK_MSG_ID_HEARTBEAT:
+            # One client must not make the vehicle vanish for every other ground station.
             return int(DENIED)
         if interval_us < 0:
             self._set_interval(mid, None, now_s)
@@ -548,12 +556,11 @@ class Vehicle:
         if not self._valid_setpoint(msg, use_pos, use_vel, use_yaw, use_rate):
             return
         yaw_ned = frames.psi_to_yaw(snap.yaw)
-        cy, sy = math.cos(yaw_ned), math.sin(yaw_ned)
         position = None
         if use_pos:
             x, y = msg.x, msg.y
-            if frame == dialect.MAV_FRAME_BODY_OFFSET_NED:
-                x, y = cy * msg.x - sy * msg.y, sy * msg.x + cy * msg.y
+            if frame in _BODY_FRAMES:  # ArduPilot turns BODY_NED positions with the yaw too
+                x, y = frames.body_to_ned(msg.x, msg.y, yaw_ned)
             if frame == dialect.MAV_FRAME_LOCAL_NED:
                 position = frames.ned_to_enu(x, y, msg.z)
             else:  # offsets from the current position, as ArduPilot reads them
@@ -563,7 +570,7 @@ class Vehicle:
         if use_vel:
             vx, vy = msg.vx, msg.vy
             if frame in _BODY_FRAMES:  # forward/right -> north/east with the current yaw
-                vx, vy = cy * msg.vx - sy * msg.vy, sy * msg.vx + cy * msg.vy
+                vx, vy = frames.body_to_ned(msg.vx, msg.vy, yaw_ned)
             velocity = frames.ned_to_enu(vx, vy, msg.vz)
         yaw = None
         if use_yaw:

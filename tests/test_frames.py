@@ -92,3 +92,13 @@ def test_e7_round_trip(deg: float) -> None:
 def test_geopoint_refuses_bad_values(lat: float, lon: float, alt: float) -> None:
     with pytest.raises(ValueError, match=r"geodetic|latitude|longitude"):
         frames.GeoPoint(lat, lon, alt)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7, math.pi / 2, -2.5, math.pi])
+def test_body_ned_round_trip_and_meaning(yaw: float) -> None:
+    north, east = frames.body_to_ned(3.0, -1.5, yaw)
+    forward, right = frames.ned_to_body(north, east, yaw)
+    assert (forward, right) == pytest.approx((3.0, -1.5))
+    # Facing east (yaw 90 deg), "forward" is east and "right" is south.
+    assert frames.body_to_ned(1.0, 0.0, math.pi / 2) == pytest.approx((0.0, 1.0))
+    assert frames.body_to_ned(0.0, 1.0, math.pi / 2) == pytest.approx((-1.0, 0.0))

@@ -266,6 +266,7 @@ def test_mode_and_arming_refusals(sim: Sim) -> None:
     sim.run(4.0)
     assert sim.ack(res.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5) == res.MAV_RESULT_FAILED  # flying
     assert sim.ack(res.MAV_CMD_COMPONENT_ARM_DISARM, 0) == res.MAV_RESULT_FAILED  # in the air
+    assert sim.ack(res.MAV_CMD_COMPONENT_ARM_DISARM, 2) == res.MAV_RESULT_UNSUPPORTED
     assert sim.ack(12345) == res.MAV_RESULT_UNSUPPORTED
     set_mode = sim.send(dialect.MAVLink_set_mode_message(1, 1, int(Mode.LOITER)))
     assert [(m.command, m.result) for m in set_mode if m.get_type() == "COMMAND_ACK"] == [
@@ -345,7 +346,13 @@ def test_message_interval_and_data_streams(sim: Sim) -> None:
     sim.telemetry[0].clear()
     sim.run(1.0)
     assert not any(m.get_type() == "ATTITUDE" for m in sim.telemetry[0])
-    assert sim.ack(dialect.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == dialect.MAV_RESULT_DENIED
+    # As ArduPilot: a message it does not stream is FAILED, and HEARTBEAT cannot be switched off.
+    assert sim.ack(dialect.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == dialect.MAV_RESULT_FAILED
+    hb = dialect.MAVLINK_MSG_ID_HEARTBEAT
+    assert sim.ack(dialect.MAV_CMD_SET_MESSAGE_INTERVAL, hb, -1) == dialect.MAV_RESULT_DENIED
+    sim.telemetry[0].clear()
+    sim.run(2.0)
+    assert any(m.get_type() == "HEARTBEAT" for m in sim.telemetry[0])
     assert sim.ack(dialect.MAV_CMD_SET_MESSAGE_INTERVAL, att, math.nan) == dialect.MAV_RESULT_DENIED
     sim.send(dialect.MAVLink_request_data_stream_message(1, 1, dialect.MAV_DATA_STREAM_ALL, 20, 1))
     sim.telemetry[0].clear()
@@ -381,7 +388,7 @@ def test_request_message_and_capabilities(sim: Sim) -> None:
     )
     hp = next(m for m in home if m.get_type() == "HOME_POSITION")
     assert hp.latitude == frames.deg_to_e7(HOME.lat_deg)
-    assert sim.ack(dialect.MAV_CMD_REQUEST_MESSAGE, 60000) == dialect.MAV_RESULT_DENIED
+    assert sim.ack(dialect.MAV_CMD_REQUEST_MESSAGE, 60000) == dialect.MAV_RESULT_FAILED
     assert sim.ack(dialect.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1) == 0
 
 
@@ -620,3 +627,38 @@ def test_turning_setpoint_stream_is_tracked_without_lag(sim: Sim) -> None:
         errors.append(frames.wrap_pi(course_ned - (heading + rate * 0.2)))
     assert max(abs(e) for e in errors[10:]) < 0.02  # a lag would be rate * tau = 0.2 rad
     assert sim.snap().speed == pytest.approx(speed, abs=0.05)
+
+
+@pytest.mark.parametrize("frame", [dialect.MAV_FRAME_BODY_NED, dialect.MAV_FRAME_BODY_OFFSET_NED])
+def test_body_frame_position_is_turned_by_the_yaw(sim: Sim, frame: int) -> None:
+    """As ArduPilot: BODY_NED and BODY_OFFSET_NED positions are forward/right of the vehicle."""
+    sim.fly()
+    start = sim.last("LOCAL_POSITION_NED")
+    yaw = frames.psi_to_yaw(sim.snap().yaw)
+    sim.setpoint(MASK_POS, frame=frame, x=12.0, y=0.0, z=0.0)
+    sim.run(12.0)
+    north, east = frames.body_to_ned(12.0, 0.0, yaw)
+    lp = sim.last("LOCAL_POSITION_NED")
+    assert (lp.x, lp.y) == pytest.approx((start.x + north, start.y + east), abs=0.4)
+
+
+def test_stop_before_run_still_ends_it() -> None:
+    """A signal that lands between start-up and the serving loop must not be lost."""
+    from sitl.fleet import FleetServer
+
+    server = FleetServer(Sim(base_port=0).core)
+    server.open()
+    try:
+        server.stop()
+        server.run()  # returns at once instead of serving forever
+    finally:
+        server.close()
+
+
+def test_a_malformed_command_row_is_contained_to_its_vehicle() -> None:
+    sim = Sim(n=2)
+    broken = sim.core.vehicles[0]
+    broken.control = lambda snap, now: (0.0, 0.0)  # type: ignore[method-assign,assignment,return-value]
+    sim.run(1.0)  # the fleet keeps ticking
+    assert sim.core.faults[0] >= 1 and sim.core.faults[1] == 0
+    assert any(m.get_type() == "HEARTBEAT" for m in sim.telemetry[1])
