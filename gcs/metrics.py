@@ -23,11 +23,10 @@ def pairwise_distances(positions: FloatArray) -> FloatArray:
 def obstacle_clearances(
     positions: FloatArray, obstacles: FloatArray, aircraft_radius: float
 ) -> FloatArray:
-    """(N, K) centre distance minus obstacle radius minus aircraft radius."""
-    if obstacles.shape[0] == 0:
-        return np.zeros((positions.shape[0], 0))
-    centre = np.linalg.norm(positions[:, None, :] - obstacles[None, :, :2], axis=2)
-    return np.asarray(centre - obstacles[None, :, 2] - aircraft_radius, dtype=np.float64)
+    """(..., N, K) centre distance minus obstacle radius minus aircraft radius, for positions of
+    shape (..., N, 2)."""
+    centre = np.linalg.norm(positions[..., :, None, :] - obstacles[:, :2], axis=-1)
+    return np.asarray(centre - obstacles[:, 2] - aircraft_radius, dtype=np.float64)
 
 
 def order_parameter(headings: FloatArray) -> float:
@@ -88,17 +87,19 @@ class RunMetrics:
     d_mean_series: list[tuple[float, float]] = field(default_factory=list)
 
     def observe_positions(self, positions: FloatArray, obstacles: FloatArray) -> None:
-        """Separation and clearance; call at every physics sub-step so no contact slips by."""
-        n = positions.shape[0]
+        """Separation and clearance of (N, 2) positions, or of (S, N, 2) sub-step positions;
+        call at every physics sub-step so no contact slips by."""
+        trace = positions.reshape(-1, *positions.shape[-2:])
+        n = trace.shape[1]
         if n >= 2:
-            distance = pairwise_distances(positions)
             upper = np.triu_indices(n, k=1)
-            pair_distance = distance[upper]
+            diff = trace[:, :, None, :] - trace[:, None, :, :]
+            pair_distance = np.linalg.norm(diff, axis=3)[:, upper[0], upper[1]]  # (S, pairs)
             self.min_separation_m = min(self.min_separation_m, float(pair_distance.min()))
-            for k in np.flatnonzero(pair_distance < 2.0 * self.aircraft_radius):
+            for k in np.flatnonzero((pair_distance < 2.0 * self.aircraft_radius).any(axis=0)):
                 self.collided_pairs.add((int(upper[0][k]), int(upper[1][k])))
-        clearance = obstacle_clearances(positions, obstacles, self.aircraft_radius)
-        if clearance.size:
+        if obstacles.shape[0]:
+            clearance = obstacle_clearances(trace, obstacles, self.aircraft_radius).min(axis=0)
             self.min_obstacle_clearance_m = min(
                 self.min_obstacle_clearance_m, float(clearance.min())
             )

@@ -24,7 +24,7 @@ from agent.guidance.tick import Mission, TickResult, agent_tick
 from gcs.metrics import RunMetrics
 from gcs.scenario import Scenario, initial_states
 from gcs.trace import MissionGeometry, SwarmFrame
-from sitl.model import HEADING, SPEED, step_fleet
+from sitl.model import HEADING, SPEED, step_fleet_traced
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -186,11 +186,10 @@ def simulate(
         if np.linalg.norm(positions.mean(axis=0) - mission.target) <= scenario.arrival_radius_m:
             arrived_at = now
             break
-        for _ in range(steps_per_tick):
-            states = step_fleet(
-                states, u_speed, u_heading, limits, dt / steps_per_tick, PHYSICS_SUBSTEP_S
-            )
-            metrics.observe_positions(states[:, :2], obstacles)
+        states, trace = step_fleet_traced(
+            states, u_speed, u_heading, limits, dt, dt / steps_per_tick
+        )
+        metrics.observe_positions(trace, obstacles)
     sim_time = arrived_at if arrived_at is not None else (tick + 1) * dt
     summary: dict[str, Any] = {
         "scenario": scenario.name,

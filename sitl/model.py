@@ -96,14 +96,28 @@ def step_fleet(
     NaN inputs are treated as zero (hold speed and heading) so a faulty command cannot corrupt
     the state.
     """
+    return step_fleet_traced(states, u_speed, u_heading, limits, dt, substep)[0]
+
+
+def step_fleet_traced(
+    states: FloatArray,
+    u_speed: FloatArray,
+    u_heading: FloatArray,
+    limits: VehicleLimits,
+    dt: float,
+    substep: float = 0.02,
+) -> tuple[FloatArray, FloatArray]:
+    """step_fleet that also returns the positions after every sub-step, (n_sub, N, 2), so that
+    separations can be checked at the physics rate."""
     if dt < 0.0:
         raise ValueError("dt must be non-negative")
     out = np.array(states, dtype=np.float64, copy=True)
     if dt == 0.0 or out.shape[0] == 0:
-        return out
+        return out, out[None, :, :2].copy()
     n_sub = max(1, int(np.ceil(dt / substep - 1e-9)))
     h = dt / n_sub
-    for _ in range(n_sub):
+    trace = np.empty((n_sub, out.shape[0], 2))
+    for k in range(n_sub):
         u_v, u_psi = saturate_inputs(out, u_speed, u_heading, limits)
         v0 = out[:, SPEED]
         v1 = np.clip(v0 + u_v * h, limits.speed_min_mps, limits.speed_max_mps)
@@ -118,7 +132,8 @@ def step_fleet(
         out[:, Y] += v_mid * h * chord * np.sin(mid_heading)
         out[:, SPEED] = v1
         out[:, HEADING] = wrap_angle(psi0 + dpsi)
-    return out
+        trace[k] = out[:, :2]
+    return out, trace
 
 
 def velocity_of(states: FloatArray) -> FloatArray:
