@@ -1,0 +1,223 @@
+"""`swarm-agent`: the on-board guidance process of one vehicle, over MAVLink and Zenoh.
+
+Argument parsing builds a validated `AgentConfig`; `main(config)`-style `run` flies it until
+SIGINT/SIGTERM, which leave the vehicle holding.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+
+from agent import wire
+from agent.bus import BusConfigError, settings_from_flags
+from agent.guidance.params import ConfigError
+from agent.loop import Agent, AgentConfig, MissionSpec
+from agent.mavlink_link import LinkError
+
+log = logging.getLogger("swarm-agent")
+
+
+class CliError(ValueError):
+    """A command-line value was refused; the message says which and why."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="swarm-agent",
+        description="On-board decentralized mesh-MPC guidance of one vehicle: MAVLink to the "
+        "autopilot, Zenoh to the rest of the swarm.",
+    )
+    p.add_argument("--id", type=int, required=True, help="agent id = MAVLink system id, 1..250")
+    p.add_argument(
+        "--mavlink",
+        required=True,
+        metavar="CONN",
+        help="pymavlink connection: udpout:HOST:PORT, udpin:HOST:PORT (udp: = udpin), "
+        "tcp:HOST:PORT, or a serial device DEV (see --baud)",
+    )
+    p.add_argument("--baud", type=int, default=115200, help="serial baud rate")
+    p.add_argument(
+        "--target-system", type=int, default=None, help="vehicle's system id if not --id"
+    )
+    p.add_argument(
+        "--mission",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="scenario TOML (e.g. configs/scenarios/s1_n3.toml); without it the agent waits "
+        "for the mission the GCS publishes on the bus",
+    )
+    p.add_argument("--swarm", default="default", help="swarm name (Zenoh key prefix chunk)")
+    p.add_argument(
+        "--zenoh-mode",
+        choices=("peer", "client"),
+        default=None,
+        help="peer (the default unless --zenoh-config says otherwise; no router needed on one "
+        "machine) or client through a zenohd router",
+    )
+    p.add_argument(
+        "--zenoh-connect", action="append", metavar="EP", help="endpoint to connect to, "
+        "e.g. tcp/10.0.0.2:7447 (repeatable); explicit endpoints turn multicast scouting off",
+    )  # fmt: skip
+    p.add_argument(
+        "--zenoh-listen", action="append", metavar="EP", help="endpoint to listen on (repeatable)"
+    )
+    p.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh JSON5 config file")
+    p.add_argument(
+        "--abort-action",
+        choices=("hold", "rtl", "land"),
+        default="hold",
+        help="what a GCS abort makes the vehicle do",
+    )
+    p.add_argument(
+        "--telemetry-timeout", type=float, default=1.0, metavar="S",
+        help="wall seconds without position telemetry before the agent stops commanding",
+    )  # fmt: skip
+    p.add_argument(
+        "--peer-stale", type=float, default=1.0, metavar="S",
+        help="vehicle seconds after which a silent peer is only predicted",
+    )  # fmt: skip
+    p.add_argument(
+        "--peer-drop", type=float, default=3.0, metavar="S",
+        help="vehicle seconds after which a silent peer is dropped",
+    )  # fmt: skip
+    p.add_argument(
+        "--stream-rate", type=float, default=20.0, metavar="HZ",
+        help="position/attitude telemetry rate to request (>= 10)",
+    )  # fmt: skip
+    p.add_argument(
+        "--preflight-timeout", type=float, default=180.0, metavar="S",
+        help="wall seconds allowed for guided mode, arming and takeoff",
+    )  # fmt: skip
+    p.add_argument(
+        "--setpoint-base",
+        choices=("measured", "integrated"),
+        default="measured",
+        help="apply the guidance inputs to the measured velocity (default) or integrate them "
+        "on the previous setpoint (a vehicle that lags its setpoints still gets the "
+        "acceleration asked for)",
+    )
+    p.add_argument("--log-level", default="INFO", help="logging level")
+    return p
+
+
+def _positive(value: float, flag: str) -> float:
+    if not (math.isfinite(value) and value > 0.0):
+        raise CliError(f"{flag} must be a positive number, got {value}")
+    return value
+
+
+def config_from_args(args: argparse.Namespace) -> AgentConfig:
+    if not wire.MIN_AGENT_ID <= args.id <= wire.MAX_AGENT_ID:
+        raise CliError("--id must be in 1..250 (255 is the GCS)")
+    if args.target_system is not None and not 1 <= args.target_system <= 255:
+        raise CliError("--target-system must be in 1..255")
+    try:
+        wire.check_swarm_name(args.swarm)
+    except ValueError as exc:
+        raise CliError(f"--swarm: {exc}") from None
+    if not args.mavlink.strip():
+        raise CliError("--mavlink must not be empty")
+    stale = _positive(args.peer_stale, "--peer-stale")
+    drop = _positive(args.peer_drop, "--peer-drop")
+    if drop < stale:
+        raise CliError("--peer-drop must be at least --peer-stale")
+    if _positive(args.stream_rate, "--stream-rate") < 10.0:
+        raise CliError("--stream-rate must be at least 10 Hz")
+    mission = None
+    if args.mission is not None:
+        # Imported here: only a mission file needs the scenario loader.
+        from gcs.scenario import load_scenario
+
+        try:
+            mission = MissionSpec.from_scenario(load_scenario(args.mission))
+        except ConfigError as exc:
+            raise CliError(f"--mission: {exc}") from None
+    try:
+        bus = settings_from_flags(
+            args.zenoh_mode, args.zenoh_listen, args.zenoh_connect, args.zenoh_config
+        )
+    except BusConfigError as exc:
+        raise CliError(str(exc)) from None
+    if args.zenoh_config is not None and not args.zenoh_config.is_file():
+        raise CliError(f"--zenoh-config {args.zenoh_config}: no such file")
+    return AgentConfig(
+        agent_id=args.id,
+        connection=args.mavlink,
+        mission=mission,
+        swarm=args.swarm,
+        bus=bus,
+        target_system=args.target_system,
+        baud=args.baud,
+        abort_action=args.abort_action,
+        telemetry_timeout_s=_positive(args.telemetry_timeout, "--telemetry-timeout"),
+        peer_stale_s=stale,
+        peer_drop_s=drop,
+        stream_rate_hz=args.stream_rate,
+        preflight_timeout_s=_positive(args.preflight_timeout, "--preflight-timeout"),
+        integrate_setpoints=args.setpoint_base == "integrated",
+    )
+
+
+def _p50_p99(samples: list[float]) -> str:
+    if not samples:
+        return "-"
+    ordered = sorted(samples)
+    p99 = ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))]
+    return f"{ordered[len(ordered) // 2]:.2f}/{p99:.2f}"
+
+
+def run(config: AgentConfig) -> int:
+    """Fly one agent until SIGINT/SIGTERM; returns the exit status."""
+    stop = threading.Event()
+
+    def _stop(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            agent = Agent(config, stop)
+        except (LinkError, BusConfigError) as exc:
+            print(f"swarm-agent: {exc}", file=sys.stderr)
+            return 1
+        try:
+            status = agent.run()
+        finally:
+            agent.close()
+        s = agent.stats
+        log.info(
+            "agent %d: stopped after %d ticks, %d missed deadlines, tick p50/p99 %s ms, "
+            "compute p50/p99 %s ms, bus rejected %s",
+            config.agent_id, s.ticks, s.missed_deadlines, _p50_p99(s.tick_ms),
+            _p50_p99(s.compute_ms), dict(agent.bus.rejected()),
+        )  # fmt: skip
+        return status
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s"
+    )
+    try:
+        config = config_from_args(args)
+    except CliError as exc:
+        print(f"swarm-agent: {exc}", file=sys.stderr)
+        return 2
+    return run(config)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

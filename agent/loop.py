@@ -1,0 +1,555 @@
+"""The agent process's loop: preflight, then one guidance tick per sampling period of vehicle time.
+
+`Guidance` is the pure part: own state + peer view in, setpoint and diagnostics out, through the
+same `agent_tick` the in-process simulator calls. `Agent` is the shell: it paces ticks by the
+vehicle's time_boot_ms (so a SITL at 10x flies the whole swarm at 10x), runs the failsafes, and
+leaves the vehicle holding on the way out.
+
+Clocks: peer ageing and tick pacing use vehicle time (seconds of time_boot_ms); telemetry age,
+command deadlines and warning rates use the wall clock given (monotonic seconds), because
+vehicle time stops exactly when telemetry does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from agent import frames, wire
+from agent.bus import Bus, BusSettings
+from agent.guidance.mpc import TrackingMpc
+from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass
+from agent.guidance.tick import Mission, TickResult, agent_tick
+from agent.mavlink_link import (
+    FlightMode,
+    LinkError,
+    MavlinkLink,
+    OwnState,
+    ShutdownError,
+    own_state,
+)
+from agent.peers import PeerTable, PeerView
+
+log = logging.getLogger(__name__)
+
+
+# --- the mission -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MissionSpec:
+    """Everything the agent needs to fly one mission."""
+
+    name: str
+    mission: Mission
+    params: GuidanceParams
+    arrival_radius_m: float
+    origin: frames.GeoPoint
+    altitude_m: float
+    """Flight altitude above the origin."""
+
+    @classmethod
+    def from_scenario(cls, scenario: Any) -> MissionSpec:
+        """From a `gcs.scenario.Scenario` (duck-typed: the agent does not import the GCS)."""
+        lat, lon, alt = scenario.geo.origin
+        return cls(
+            name=scenario.name,
+            mission=Mission(scenario.target_array, scenario.obstacle_array),
+            params=scenario.params,
+            arrival_radius_m=scenario.arrival_radius_m,
+            origin=frames.GeoPoint(lat, lon, alt),
+            altitude_m=scenario.geo.altitude_m,
+        )
+
+    @classmethod
+    def from_wire(cls, msg: wire.MissionMessage) -> MissionSpec:
+        """From the GCS's mission message; ConfigError if its parameters are refused."""
+        params = build_dataclass(GuidanceParams, msg.params, f"mission {msg.mission_id} params")
+        try:
+            origin = frames.GeoPoint(*msg.origin)
+        except ValueError as exc:
+            raise ConfigError(f"mission {msg.mission_id}: {exc}") from None
+        return cls(
+            name=msg.mission_id,
+            mission=Mission(np.array(msg.target), np.array(msg.obstacles).reshape(-1, 3)),
+            params=params,
+            arrival_radius_m=msg.arrival_radius_m,
+            origin=origin,
+            altitude_m=msg.altitude_m,
+        )
+
+    def to_wire(self) -> wire.MissionMessage:
+        o = self.origin
+        return wire.MissionMessage(
+            mission_id=self.name,
+            target=(float(self.mission.target[0]), float(self.mission.target[1])),
+            obstacles=tuple((float(a), float(b), float(c)) for a, b, c in self.mission.obstacles),
+            arrival_radius_m=self.arrival_radius_m,
+            origin=(o.lat_deg, o.lon_deg, o.alt_m),
+            altitude_m=self.altitude_m,
+            params=dataclasses.asdict(self.params),
+        )
+
+
+# --- the pure guidance step --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One tick's output: the setpoint (mission frame) and what produced it."""
+
+    v_east: float
+    v_north: float
+    psi_rate: float
+    arrived: bool
+    result: TickResult | None
+    """None when the tick failed and the stop fallback was commanded."""
+    neighbour_ids: tuple[int, ...] = ()
+
+
+def setpoint_from_inputs(
+    speed: float, heading: float, u_speed: float, u_heading: float, dt: float, speed_max: float
+) -> tuple[float, float, float]:
+    """(v_east, v_north, psi_rate) the flight controller should fly over the next period:
+    speed V + u_V dt along heading psi + u_psi dt, turning at u_psi."""
+    v = min(max(speed + u_speed * dt, 0.0), speed_max)
+    psi = heading + u_heading * dt
+    return v * math.cos(psi), v * math.sin(psi), u_heading
+
+
+class SetpointShaper:
+    """Turns the guidance inputs into the velocity setpoint of the next period.
+
+    With `integrate` the inputs are integrated on the previous setpoint rather than on the
+    measured velocity: a vehicle tracks a velocity setpoint with a lag, and re-basing on the
+    lagging measurement every tick delivers only a fraction of the acceleration the MPC asked
+    for. The setpoint is re-based on the measurement when the two drift apart by more than
+    `rebase_error_mps` (start, saturation, a vehicle that cannot follow).
+    """
+
+    def __init__(
+        self, dt: float, speed_max: float, integrate: bool, rebase_error_mps: float = 1.5
+    ) -> None:
+        self.dt, self.speed_max, self.integrate = dt, speed_max, integrate
+        self.rebase_error_mps = rebase_error_mps
+        self._last: tuple[float, float] | None = None  # (V, psi) of the last setpoint
+        self.rebases = 0
+
+    def reset(self) -> None:
+        self._last = None
+
+    def __call__(
+        self, own: OwnState, u_speed: float, u_heading: float
+    ) -> tuple[float, float, float]:
+        speed, heading = own.speed, own.heading
+        if self.integrate and self._last is not None:
+            v, psi = self._last
+            error = math.hypot(v * math.cos(psi) - own.vx, v * math.sin(psi) - own.vy)
+            if error <= self.rebase_error_mps:
+                speed, heading = v, psi
+            else:
+                self.rebases += 1
+        ve, vn, rate = setpoint_from_inputs(
+            speed, heading, u_speed, u_heading, self.dt, self.speed_max
+        )
+        self._last = (math.hypot(ve, vn), math.atan2(vn, ve) if (ve or vn) else heading)
+        return ve, vn, rate
+
+
+class Guidance:
+    """The guidance of one agent over its mission; stateful only through its warm-started MPC
+    and its setpoint shaper."""
+
+    def __init__(self, agent_id: int, spec: MissionSpec, integrate_setpoints: bool = False) -> None:
+        self.agent_id = agent_id
+        self.spec = spec
+        self.mpc = TrackingMpc(spec.params)
+        self.shaper = SetpointShaper(
+            spec.params.sample_period_s, spec.params.speed_max_mps, integrate_setpoints
+        )
+        self.tick_errors = 0
+
+    def step(self, own: OwnState, peers: PeerView) -> Decision:
+        positions = np.vstack([[own.x, own.y], peers.positions])
+        speeds = np.concatenate([[own.speed], peers.speeds])
+        headings = np.concatenate([[own.heading], peers.headings])
+        fresh = positions[np.concatenate([[True], ~peers.stale])]
+        arrived = bool(
+            np.linalg.norm(fresh.mean(axis=0) - self.spec.mission.target)
+            <= self.spec.arrival_radius_m
+        )
+        try:
+            result = agent_tick(0, positions, speeds, headings, self.spec.mission, self.mpc)
+        except Exception:
+            # The MPC has its own fallback for an infeasible QP; this is for anything else.
+            # A multicopter is safest stopped: its own controller then holds it.
+            self.tick_errors += 1
+            log.exception("agent %d: guidance tick failed; commanding a stop", self.agent_id)
+            self.shaper.reset()
+            return Decision(0.0, 0.0, 0.0, arrived, None)
+        ve, vn, rate = self.shaper(own, result.u_speed, result.u_heading)
+        if not all(math.isfinite(v) for v in (ve, vn, rate)):
+            self.tick_errors += 1
+            self.shaper.reset()
+            return Decision(0.0, 0.0, 0.0, arrived, result)
+        ids = np.concatenate([[self.agent_id], peers.ids])
+        neighbours = tuple(int(ids[r]) for r in result.visible_neighbours)
+        return Decision(ve, vn, rate, arrived, result, neighbours)
+
+
+# --- the process shell -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """One agent process, validated by the CLI."""
+
+    agent_id: int
+    connection: str
+    mission: MissionSpec | None
+    """None: wait for the mission the GCS publishes on the bus."""
+    swarm: str = "default"
+    bus: BusSettings = field(default_factory=BusSettings)
+    target_system: int | None = None
+    """The vehicle's MAVLink system id; None: the agent id."""
+    baud: int = 115200
+    abort_action: wire.AbortAction = "hold"
+    telemetry_timeout_s: float = 1.0
+    """Wall seconds without a position fix after which the agent stops commanding."""
+    peer_stale_s: float = 1.0
+    """Vehicle seconds after which a silent peer is only a prediction."""
+    peer_drop_s: float = 3.0
+    """Vehicle seconds after which a silent peer is forgotten."""
+    stream_rate_hz: float = 20.0
+    heartbeat_timeout_s: float = 30.0
+    preflight_timeout_s: float = 180.0
+    """Wall seconds for the whole preflight (an ArduPilot EKF can take a minute)."""
+    integrate_setpoints: bool = False
+    """See `SetpointShaper`; False (default) bases every setpoint on the measured velocity."""
+    mission_timeout_s: float = math.inf
+    """Wall seconds to wait for a mission on the bus."""
+
+    @property
+    def vehicle_id(self) -> int:
+        return self.agent_id if self.target_system is None else self.target_system
+
+
+@dataclass
+class Stats:
+    ticks: int = 0
+    missed_deadlines: int = 0
+    tick_ms: list[float] = field(default_factory=list)
+    """Telemetry received -> setpoint sent, per tick, ms."""
+    compute_ms: list[float] = field(default_factory=list)
+    """Tick start -> setpoint sent (the guidance itself), per tick, ms."""
+    telemetry_failsafes: int = 0
+
+
+class Agent:
+    """The agent process around one vehicle link and one bus session."""
+
+    def __init__(
+        self,
+        config: AgentConfig,
+        stop: threading.Event,
+        link_factory: Callable[[AgentConfig], MavlinkLink] | None = None,
+        bus_factory: Callable[[AgentConfig, Callable[[], float]], Bus] | None = None,
+        wall_clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.config = config
+        self.stop = stop
+        self.clock = wall_clock
+        self.status: wire.AgentStatus = "preflight"
+        self.stats = Stats()
+        self._seq = 0
+        self._last_idle_publish = -math.inf
+        self.link = (link_factory or _default_link)(config)
+        self.bus = (bus_factory or _default_bus)(config, self.vehicle_time_s)
+        self.spec = config.mission
+        self.peers = PeerTable(config.agent_id, config.peer_stale_s, config.peer_drop_s)
+        self.guidance: Guidance | None = None
+        self.own: OwnState | None = None
+
+    def current_status(self) -> wire.AgentStatus:
+        # a call, so the type checker does not carry a narrowed status across other calls
+        return self.status
+
+    def vehicle_time_s(self) -> float:
+        fix = self.link.fix
+        return fix.time_boot_ms * 1e-3 if fix is not None else 0.0
+
+    def close(self) -> None:
+        self.bus.close()
+        self.link.close()
+
+    # --- publishing ----------------------------------------------------------------------------
+
+    def _update_own(self) -> OwnState | None:
+        fix = self.link.fix
+        if fix is None or self.spec is None:
+            return None
+        self.own = own_state(fix, self.link.yaw, self.spec.origin)
+        return self.own
+
+    def publish_state(self) -> None:
+        own = self.own
+        if own is None:
+            return
+        self._seq += 1
+        p = own.point
+        try:
+            self.bus.publish_state(
+                wire.StateMessage(
+                    id=self.config.agent_id,
+                    seq=self._seq,
+                    time_boot_ms=own.time_boot_ms,
+                    x=own.x,
+                    y=own.y,
+                    lat_deg=p.lat_deg,
+                    lon_deg=p.lon_deg,
+                    alt_m=p.alt_m,
+                    speed=own.speed,
+                    heading=own.heading,
+                    vx=own.vx,
+                    vy=own.vy,
+                    status=self.status,
+                )
+            )
+        except Exception:  # a closing session must not take the loop down
+            log.exception("agent %d: state publish failed", self.config.agent_id)
+
+    def _idle(self) -> None:
+        """Runs between polls of every wait: cancels on shutdown, keeps the swarm informed."""
+        if self.stop.is_set():
+            raise ShutdownError()
+        now = self.clock()
+        period = self.spec.params.sample_period_s if self.spec is not None else 0.2
+        if now - self._last_idle_publish >= period:
+            self._last_idle_publish = now
+            self._update_own()
+            self.publish_state()
+
+    # --- phases --------------------------------------------------------------------------------
+
+    def wait_for_mission(self) -> MissionSpec:
+        self.status = "waiting_mission"
+        deadline = self.clock() + self.config.mission_timeout_s
+        refused: str | None = None
+        while True:
+            msg = self.bus.mission()
+            if msg is not None:
+                try:
+                    return MissionSpec.from_wire(msg)
+                except ConfigError as exc:
+                    if str(exc) != refused:
+                        refused = str(exc)
+                        log.error("agent %d: mission refused: %s", self.config.agent_id, exc)
+            if self.clock() > deadline:
+                raise LinkError("no valid mission heard on the bus")
+            self.link.poll(0.1)
+            self._idle()
+
+    def preflight(self) -> None:
+        """Streams, guided mode, arm, take off to the mission altitude; returns once there."""
+        assert self.spec is not None
+        cfg, link, idle = self.config, self.link, self._idle
+        self.status = "preflight"
+        link.wait_heartbeat(cfg.heartbeat_timeout_s, idle)
+        link.request_streams(cfg.stream_rate_hz, cfg.heartbeat_timeout_s, idle)
+        deadline = self.clock() + cfg.preflight_timeout_s
+
+        def left() -> float:
+            return max(deadline - self.clock(), 0.1)
+
+        fix = link.fix
+        assert fix is not None
+        home_alt = fix.point.alt_m - fix.relative_alt_m
+        climb_to = self.spec.origin.alt_m + self.spec.altitude_m - home_alt
+        if climb_to < 1.0:
+            raise LinkError(f"mission altitude is {climb_to:.1f} m above home; refusing")
+        hb = link.heartbeat
+        airborne = hb is not None and hb.armed and fix.relative_alt_m > 0.5 * climb_to
+        px4 = link.autopilot.value == "px4"
+        if not px4:
+            link.set_mode(FlightMode.GUIDED, left(), idle)
+        if not airborne:
+            link.arm(left(), idle)
+            link.takeoff(climb_to, left(), idle)
+            link.wait(
+                lambda: link.fix is not None and link.fix.relative_alt_m >= 0.95 * climb_to,
+                left(), "takeoff altitude", idle,
+            )  # fmt: skip
+        if px4:
+            # PX4 refuses OFFBOARD unless setpoints already stream (> 2 Hz); stream a hover.
+            def streaming_idle() -> None:
+                link.send_velocity(0.0, 0.0, 0.0)
+                idle()
+
+            started = self.clock()
+            link.wait(lambda: self.clock() - started >= 1.0, 5.0, "setpoint stream", streaming_idle)
+            link.set_mode(FlightMode.GUIDED, left(), streaming_idle)
+        self.status = "ready"
+        log.info(
+            "agent %d: ready at %.1f m", cfg.agent_id, link.fix.relative_alt_m if link.fix else 0
+        )
+
+    def _abort(self) -> None:
+        action = self.config.abort_action
+        log.warning("agent %d: abort from the GCS: %s", self.config.agent_id, action)
+        self.status = "aborted"
+        try:
+            if action == "rtl":
+                self.link.return_to_launch(10.0, self._idle)
+            elif action == "land":
+                self.link.land(10.0, self._idle)
+            else:
+                self.link.hold(10.0, self._idle)
+        except LinkError as exc:
+            log.error("agent %d: abort action failed: %s", self.config.agent_id, exc)
+
+    def guide(self) -> None:
+        """Tick on vehicle time until stopped (arrival and abort keep the agent publishing)."""
+        assert self.spec is not None
+        cfg, link = self.config, self.link
+        self.guidance = Guidance(cfg.agent_id, self.spec, cfg.integrate_setpoints)
+        period_ms = round(self.spec.params.sample_period_s * 1000)
+        next_tick_ms: int | None = None
+        self.status = "guiding"
+        while not self.stop.is_set():
+            link.poll(0.05)
+            for command in self.bus.take_commands():
+                if command.action == "abort" and self.status in ("guiding", "arrived", "ready"):
+                    self._abort()
+            fix = link.fix
+            if fix is None or self.clock() - link.fix_received_s > cfg.telemetry_timeout_s:
+                self._telemetry_failsafe()
+                continue
+            if self.current_status() == "failsafe_telemetry":
+                log.warning("agent %d: telemetry back; resuming", cfg.agent_id)
+                self.status = "guiding"
+                self.guidance.shaper.reset()
+                next_tick_ms = None
+            now_ms = fix.time_boot_ms
+            if next_tick_ms is None or now_ms < next_tick_ms - 10 * period_ms:
+                next_tick_ms = now_ms  # first tick, or the vehicle rebooted
+            if now_ms < next_tick_ms:
+                continue
+            behind = (now_ms - next_tick_ms) // period_ms
+            self.stats.missed_deadlines += behind
+            next_tick_ms += (behind + 1) * period_ms
+            self.tick()
+
+    def _telemetry_failsafe(self) -> None:
+        if self.status == "guiding":
+            self.stats.telemetry_failsafes += 1
+            log.error(
+                "agent %d: no telemetry for %.1f s; not commanding (the vehicle's own timeout "
+                "holds it)", self.config.agent_id, self.config.telemetry_timeout_s,
+            )  # fmt: skip
+            self.status = "failsafe_telemetry"
+        now = self.clock()
+        if now - self._last_idle_publish >= 0.5:
+            self._last_idle_publish = now
+            self.publish_state()  # stale position, but the status tells the swarm and GCS
+
+    def tick(self) -> None:
+        """One guidance tick on the latest fix."""
+        assert self.guidance is not None and self.spec is not None
+        began = self.clock()
+        own = self._update_own()
+        assert own is not None
+        now_s = own.time_boot_ms * 1e-3
+        for state, heard_s in self.bus.take_states():
+            self.peers.update(state, heard_s)
+        view = self.peers.view(now_s)
+        decision: Decision | None = None
+        if self.status == "guiding":
+            decision = self.guidance.step(own, view)
+            if decision.arrived:
+                self.status = "arrived"
+                log.info("agent %d: swarm arrived; holding", self.config.agent_id)
+                self.link.hold(5.0, self._idle)
+            else:
+                self.link.send_velocity(decision.v_east, decision.v_north, decision.psi_rate)
+        sent = self.clock()
+        tick_ms = 1e3 * (sent - self.link.fix_received_s)
+        self.stats.ticks += 1
+        self.stats.tick_ms.append(tick_ms)
+        self.stats.compute_ms.append(1e3 * (sent - began))
+        if len(self.stats.tick_ms) > 100_000:  # bounded, for very long flights
+            del self.stats.tick_ms[:50_000], self.stats.compute_ms[:50_000]
+        self.publish_state()
+        self._publish_diag(own, decision, tick_ms)
+
+    def _publish_diag(self, own: OwnState, decision: Decision | None, tick_ms: float) -> None:
+        result = decision.result if decision is not None else None
+        solution = result.solution if result is not None else None
+        predicted: tuple[tuple[float, float], ...] = ()
+        if solution is not None:
+            pts = np.asarray(solution.predicted_positions, dtype=np.float64).reshape(-1, 2)
+            if np.all(np.isfinite(pts)):
+                predicted = tuple((float(a), float(b)) for a, b in pts)
+        solver_ms = float(solution.solver_ms) if solution is not None else 0.0
+        diag = wire.DiagMessage(
+            id=self.config.agent_id,
+            seq=self._seq,
+            time_boot_ms=own.time_boot_ms,
+            status=self.status,
+            tick_ms=max(tick_ms, 0.0),
+            solver_ms=solver_ms if math.isfinite(solver_ms) else 0.0,
+            solver_status=solution.status.value if solution is not None else "none",
+            slack_used=bool(solution.slack_used) if solution is not None else False,
+            fallback=bool(solution.fallback) if solution is not None else decision is not None,
+            active_constraints=solution.active_threats if solution is not None else 0,
+            visible_neighbours=decision.neighbour_ids if decision is not None else (),
+            predicted=predicted,
+            missed_deadlines=self.stats.missed_deadlines,
+            rejected=self.bus.rejected(),
+        )
+        try:
+            self.bus.publish_diag(diag)
+        except Exception:
+            log.exception("agent %d: diag publish failed", self.config.agent_id)
+
+    def shutdown(self) -> None:
+        """Leave the vehicle holding if this agent was flying it."""
+        if self.status in ("guiding", "ready"):
+            try:
+                self.link.hold(3.0)
+            except LinkError as exc:
+                log.error("agent %d: hold on shutdown failed: %s", self.config.agent_id, exc)
+        self.status = "stopped"
+        self._update_own()
+        self.publish_state()
+
+    def run(self) -> int:
+        """The whole life of the agent; returns the process exit status."""
+        try:
+            if self.spec is None:
+                self.spec = self.wait_for_mission()
+            self.preflight()
+            self.guide()
+            return 0
+        except ShutdownError:
+            return 0
+        except LinkError as exc:
+            log.error("agent %d: %s", self.config.agent_id, exc)
+            return 1
+        finally:
+            self.shutdown()
+
+
+def _default_link(config: AgentConfig) -> MavlinkLink:
+    return MavlinkLink(config.connection, config.vehicle_id, config.agent_id, config.baud)
+
+
+def _default_bus(config: AgentConfig, vehicle_clock: Callable[[], float]) -> Bus:
+    return Bus(config.bus, config.swarm, config.agent_id, vehicle_clock, config.peer_drop_s)

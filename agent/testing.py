@@ -1,0 +1,286 @@
+"""Helpers that fly real `swarm-agent` processes against a real `sitl-fleet` on loopback, for the
+end-to-end tests and the benchmark.
+
+`SwarmRun` starts the fleet (homes at the scenario's start positions about its geodetic origin),
+one agent process per vehicle and an observer bus session; it watches the vehicles' own
+telemetry (the truth) and the bus, and ends every process by its pid. Waits take deadlines.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import math
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent import frames, wire
+from agent.bus import Bus, BusSettings
+from gcs.metrics import obstacle_clearances
+from gcs.scenario import Scenario, initial_states
+from sitl.testing import FleetProcess, UdpClient
+
+OBSERVER_ID = 250
+"""Bus id of the watching session (no agent uses it)."""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Watch:
+    """What was seen: truth from MAVLink, statuses and diagnostics from the bus."""
+
+    positions: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+    """Latest (x, y, up) per vehicle in the mission frame, from its GLOBAL_POSITION_INT."""
+    min_separation_m: float = math.inf
+    min_clearance_m: float = math.inf
+    """Smallest edge-to-edge distance between an airborne vehicle and an obstacle."""
+    status: dict[int, str] = field(default_factory=dict)
+    states: dict[int, wire.StateMessage] = field(default_factory=dict)
+    diags: dict[int, wire.DiagMessage] = field(default_factory=dict)
+    tick_ms: list[float] = field(default_factory=list)
+    """tick_ms of every diag published while guiding."""
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+class SwarmRun:
+    """sitl-fleet + one agent per vehicle + an observer on the bus; a context manager."""
+
+    def __init__(
+        self,
+        workdir: Path,
+        swarm: str,
+        scenario: Scenario,
+        scenario_path: Path,
+        speedup: float,
+        seed: int = 1,
+        agent_args: tuple[str, ...] = (),
+        mission_file: bool = True,
+    ) -> None:
+        self.workdir, self.swarm, self.scenario = workdir, swarm, scenario
+        self.scenario_path, self.speedup, self.seed = scenario_path, speedup, seed
+        self.agent_args = agent_args
+        self.mission_file = mission_file
+        """False: agents start without --mission and wait for it on the bus."""
+        self.n = scenario.swarm.n
+        lat, lon, alt = scenario.geo.origin
+        self.origin = frames.GeoPoint(lat, lon, alt)
+        self.watch = Watch()
+        self.agents: dict[int, subprocess.Popen[bytes]] = {}
+        self.ended: set[int] = set()
+        """Agents ended on purpose (killed or stopped)."""
+        self.ports = {k: free_port() for k in range(self.n + 1)}  # 0: the observer
+        self._stack = contextlib.ExitStack()
+
+    def endpoint(self, k: int) -> str:
+        return f"tcp/127.0.0.1:{self.ports[k]}"
+
+    def __enter__(self) -> SwarmRun:
+        try:
+            self._start()
+        except BaseException:
+            self._stack.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stack.close()
+
+    def _start(self) -> None:
+        starts = initial_states(self.scenario, self.seed)[:, :2]
+        positions = self.workdir / "positions.txt"
+        positions.write_text("".join(f"{e},{n}\n" for e, n in starts))
+        o = self.origin
+        self.fleet = self._stack.enter_context(
+            FleetProcess(
+                ["--n", str(self.n), "--base-port", "0", "--speedup", str(self.speedup),
+                 "--ready-after", "2", "--home", f"{o.lat_deg},{o.lon_deg},{o.alt_m}",
+                 "--positions", str(positions)]
+            )
+        )  # fmt: skip
+        self.observer = self._stack.enter_context(
+            Bus(
+                BusSettings(listen=(self.endpoint(0),)),
+                self.swarm,
+                OBSERVER_ID,
+                time.monotonic,
+                3.0,
+            )
+        )
+        sub = self.observer.session.declare_subscriber(
+            f"meshswarm/{self.swarm}/uav/*/diag", self._on_diag
+        )
+        self._stack.callback(sub.undeclare)
+        self.truth = {
+            k: self._stack.enter_context(UdpClient(self.fleet.addresses[k]))
+            for k in range(1, self.n + 1)
+        }
+        for client in self.truth.values():
+            client.hello()
+        self._stack.callback(self.stop_agents)
+        for k in range(1, self.n + 1):
+            self.start_agent(k)
+
+    def start_agent(self, k: int) -> None:
+        host, port = self.fleet.addresses[k]
+        args = [
+            sys.executable, "-m", "agent.cli", "--id", str(k), "--mavlink", f"udpout:{host}:{port}",
+            "--swarm", self.swarm, "--zenoh-listen", self.endpoint(k), "--log-level", "INFO",
+            *self.agent_args,
+        ]  # fmt: skip
+        if self.mission_file:
+            args += ["--mission", str(self.scenario_path)]
+        for j in range(self.n + 1):
+            if j != k:
+                args += ["--zenoh-connect", self.endpoint(j)]
+        log = (self.workdir / f"agent{k}.log").open("wb")
+        self._stack.callback(log.close)
+        self.agents[k] = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
+
+    def stop_agents(self) -> None:
+        """SIGTERM every agent still running (by pid) and wait; kill any that hangs."""
+        self.ended.update(self.agents)
+        for proc in self.agents.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in self.agents.values():
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=10)
+
+    def kill_agent(self, k: int) -> None:
+        self.ended.add(k)
+        self.agents[k].kill()
+        self.agents[k].wait(timeout=10)
+
+    def log(self, k: int) -> str:
+        return (self.workdir / f"agent{k}.log").read_text(errors="replace")
+
+    def _on_diag(self, sample: Any) -> None:
+        try:
+            diag = wire.decode_diag(sample.payload.to_bytes())
+        except wire.WireError:
+            return
+        with self.watch.lock:
+            self.watch.diags[diag.id] = diag
+            if diag.status == "guiding":
+                self.watch.tick_ms.append(diag.tick_ms)
+
+    def pump(self, timeout_s: float = 0.02) -> None:
+        """Read truth and bus once; update separation and clearance."""
+        w = self.watch
+        for k, client in self.truth.items():
+            for msg in client.poll(timeout_s / self.n):
+                if msg.get_type() == "GLOBAL_POSITION_INT":
+                    point = frames.GeoPoint(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
+                    w.positions[k] = frames.geodetic_to_enu(point, self.origin)
+        for state, _ in self.observer.take_states():
+            w.status[state.id] = state.status
+            w.states[state.id] = state
+        if len(w.positions) < self.n:
+            return
+        ids = sorted(w.positions)
+        xy = np.array([w.positions[k][:2] for k in ids])
+        for a, b in itertools.combinations(range(self.n), 2):
+            w.min_separation_m = min(w.min_separation_m, float(np.linalg.norm(xy[a] - xy[b])))
+        airborne = np.array([w.positions[k][2] > 5.0 for k in ids])
+        if airborne.any() and self.scenario.obstacles:
+            radius = self.scenario.params.aircraft_radius_m
+            clearance = obstacle_clearances(xy[airborne], self.scenario.obstacle_array, radius)
+            w.min_clearance_m = min(w.min_clearance_m, float(clearance.min()))
+
+    def until(self, condition: Callable[[], bool], timeout_s: float, what: str) -> None:
+        """Pump until condition() holds; AssertionError with the agents' logs at the deadline
+        or when an agent not killed on purpose exits."""
+        deadline = time.monotonic() + timeout_s
+        last_hello = time.monotonic()
+        while not condition():
+            for k, proc in self.agents.items():
+                if proc.poll() is not None and k not in self.ended:
+                    raise AssertionError(f"agent {k} exited early:\n{self.log(k)[-3000:]}")
+            if time.monotonic() > deadline:
+                logs = "\n".join(self.log(k)[-1500:] for k in self.agents)
+                raise AssertionError(
+                    f"{what}: not before the deadline; {self.watch.status}\n{logs}"
+                )
+            if time.monotonic() - last_hello > 5.0:  # stay a client of every vehicle
+                last_hello = time.monotonic()
+                for client in self.truth.values():
+                    client.hello()
+            self.pump()
+
+    def all_status(self, status: str, ids: set[int] | None = None) -> bool:
+        ids = ids if ids is not None else set(range(1, self.n + 1))
+        return all(self.watch.status.get(k) == status for k in ids)
+
+    def centroid_distance(self, ids: set[int]) -> float:
+        xy = np.array([self.watch.positions[k][:2] for k in sorted(ids)])
+        return float(np.linalg.norm(xy.mean(axis=0) - self.scenario.target_array))
+
+
+def flood(
+    bus: Bus,
+    swarm: str,
+    victims: list[int],
+    stop: threading.Event,
+    captured: Callable[[], dict[int, wire.StateMessage]],
+    rng: np.random.Generator,
+    rate_hz: float = 500.0,
+) -> int:
+    """Publish hostile payloads on the victims' state keys until stopped: random bytes, NaN,
+    wrong types, kinds and versions, spoofed ids, replays of real states and forged far-ahead
+    sequence numbers, about `rate_hz` a second. Returns how many were sent."""
+    i = 0
+    while not stop.is_set():
+        i += 1
+        k = victims[i % len(victims)]
+        real = captured().get(k)
+        choice = i % 8
+        payload: bytes
+        if real is None or choice == 0:
+            payload = rng.bytes(int(rng.integers(0, 300)))
+        elif choice == 1:
+            payload = wire.encode_state(real).replace(b'"x":', b'"x":NaN,"q":', 1)
+        elif choice == 2:
+            payload = b'{"v":1,"kind":"state","id":"one"}'
+        elif choice == 3:
+            payload = wire.encode_state(real).replace(b'"v":1', b'"v":7')
+        elif choice == 4:  # a replay of a real, already delivered state
+            payload = wire.encode_state(real)
+        elif choice == 5:  # forged far-ahead sequence number and position
+            payload = wire.encode_state(replace(real, seq=real.seq + 10**6, x=0.0, y=0.0))
+        elif choice == 6:
+            payload = b"[" * 5000
+        else:
+            payload = wire.encode_diag(
+                wire.DiagMessage(k, i, 0, "guiding", 0.0, 0.0, "x", False, False, 0, (), (), 0)
+            )
+        bus.put_raw(wire.state_key(swarm, k), payload)
+        if i % 10 == 0:
+            time.sleep(10.0 / rate_hz)  # pacing only: the payloads are not timed
+    return i
+
+
+def read_rss_mb(pid: int) -> float:
+    """Resident memory of a process, MB (Linux /proc)."""
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return math.nan

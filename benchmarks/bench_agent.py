@@ -1,0 +1,142 @@
+"""Benchmark of `swarm-agent` against the bars of issue 4, on this machine.
+
+1. Tick latency, telemetry received -> setpoint sent, with N agent processes (default 10, s1_n10)
+   flying a real `sitl-fleet` at speedup 1: each agent's own measurement (diag `tick_ms`, from
+   the arrival of the GLOBAL_POSITION_INT datagram to the SET_POSITION_TARGET_LOCAL_NED sent),
+   p50/p99/max over a window of guided flight. Bar: p99 <= 5 ms.
+2. Resident memory of every agent process over the same run (/proc VmRSS). Bar: < 200 MB.
+3. Bus latency: a state published by one Zenoh session reaches another (separate sessions over
+   tcp loopback, multicast scouting off), one-way, p50/p99/max. Bar: p99 <= 5 ms. Measured in
+   one process (both sessions share the monotonic clock), so it includes the GIL hand-over.
+
+    .venv/bin/python benchmarks/bench_agent.py [--scenario configs/scenarios/s1_n10.toml]
+                                              [--window 20] [--bus-samples 2000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from agent import wire
+from agent.bus import Bus, BusSettings
+from agent.testing import SwarmRun, free_port, read_rss_mb
+from gcs.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def percentiles(samples: list[float]) -> str:
+    a = np.asarray(samples)
+    return (
+        f"p50 {np.percentile(a, 50):.2f}  p99 {np.percentile(a, 99):.2f}  max {a.max():.2f} ms"
+        f"  (n={a.size})"
+    )
+
+
+def bench_agents(scenario_path: Path, window_s: float, speedup: float) -> None:
+    scenario = load_scenario(scenario_path)
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        SwarmRun(Path(tmp), "bench", scenario, scenario_path, speedup) as run,
+    ):
+        n = scenario.swarm.n
+        rss: dict[int, float] = {}
+
+        def sample_rss() -> None:
+            for k, proc in run.agents.items():
+                if proc.poll() is None:
+                    rss[k] = max(rss.get(k, 0.0), read_rss_mb(proc.pid))
+
+        run.until(lambda: run.all_status("guiding"), 120.0, "preflight")
+        run.watch.tick_ms.clear()
+        started = time.monotonic()
+        last_rss = 0.0
+
+        def done() -> bool:
+            nonlocal last_rss
+            if time.monotonic() - last_rss > 1.0:
+                last_rss = time.monotonic()
+                sample_rss()
+            return time.monotonic() - started > window_s or run.all_status("arrived")
+
+        run.until(done, window_s + 10.0, "measuring window")
+        with run.watch.lock:
+            ticks = list(run.watch.tick_ms)
+        missed = {k: d.missed_deadlines for k, d in run.watch.diags.items()}
+        print(f"{n} agents, speedup {speedup:g}, {time.monotonic() - started:.1f} s guided")
+        print(f"  tick latency telemetry->setpoint: {percentiles(ticks)}")
+        print(f"  missed deadlines per agent: {missed}")
+        print(f"  RSS per agent (max over run): {max(rss.values()):.1f} MB max, "
+              f"{np.mean(list(rss.values())):.1f} MB mean")  # fmt: skip
+        print(f"  min separation {run.watch.min_separation_m:.1f} m, "
+              f"min obstacle clearance {run.watch.min_clearance_m:.2f} m")  # fmt: skip
+        run.stop_agents()
+        for k in sorted(run.agents):
+            lines = [line for line in run.log(k).splitlines() if "stopped after" in line]
+            print("  " + (lines[-1].split(" INFO swarm-agent ")[-1] if lines else f"agent {k}: ?"))
+
+
+def bench_bus(samples: int, rate_hz: float) -> None:
+    pa, pb = free_port(), free_port()
+    sent: dict[int, float] = {}
+    latencies: list[float] = []
+    got = threading.Event()
+    with (
+        Bus(BusSettings(listen=(f"tcp/127.0.0.1:{pa}",)), "bench", 1, time.monotonic, 5.0) as a,
+        Bus(
+            BusSettings(listen=(f"tcp/127.0.0.1:{pb}",), connect=(f"tcp/127.0.0.1:{pa}",)),
+            "bench", 2, time.monotonic, 5.0,
+        ) as b,
+    ):  # fmt: skip
+        original = b._handle_state
+
+        def timed(key: str, payload: bytes) -> None:
+            arrived = time.perf_counter()
+            original(key, payload)
+            for state, _ in b.take_states():
+                if state.seq in sent:
+                    latencies.append(1e3 * (arrived - sent[state.seq]))
+            got.set()
+
+        b._handle_state = timed  # type: ignore[method-assign]  # measure at the callback
+        base = wire.StateMessage(1, 0, 0, 500.0, 100.0, 40.85, 14.26, 20.0, 5.0, 1.5, 0.3, 5.0,
+                                 "guiding")  # fmt: skip
+        seq = 0
+        deadline = time.monotonic() + 10.0
+        while not got.is_set() and time.monotonic() < deadline:  # link up
+            seq += 1
+            a.publish_state(replace(base, seq=seq))
+            got.wait(0.05)
+        latencies.clear()
+        period = 1.0 / rate_hz
+        for _ in range(samples):
+            seq += 1
+            msg = replace(base, seq=seq)
+            sent[seq] = time.perf_counter()
+            a.publish_state(msg)
+            time.sleep(period)
+        time.sleep(0.2)
+    print(f"bus one-way latency at {rate_hz:g} Hz: {percentiles(latencies)}")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--scenario", type=Path, default=ROOT / "configs/scenarios/s1_n10.toml")
+    p.add_argument("--window", type=float, default=20.0, help="wall seconds of guided flight")
+    p.add_argument("--speedup", type=float, default=1.0)
+    p.add_argument("--bus-samples", type=int, default=2000)
+    p.add_argument("--bus-rate", type=float, default=50.0)
+    args = p.parse_args()
+    bench_bus(args.bus_samples, args.bus_rate)
+    bench_agents(args.scenario, args.window, args.speedup)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,205 @@
+"""Pure parts of the agent: MAVLink message <-> state conversions, the setpoint, peer ageing,
+the guidance step, the mission on the wire and the command line."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent import frames, wire
+from agent.cli import CliError, build_parser, config_from_args, main
+from agent.loop import Guidance, MissionSpec, SetpointShaper, setpoint_from_inputs
+from agent.mavlink_link import (
+    VELOCITY_YAW_RATE_MASK,
+    Autopilot,
+    FlightMode,
+    OwnState,
+    PositionFix,
+    custom_mode,
+    dialect,
+    own_state,
+    position_fix,
+    set_mode_params,
+    velocity_setpoint,
+)
+from agent.peers import PeerTable
+from gcs.scenario import load_scenario
+
+ORIGIN = frames.GeoPoint(40.8518, 14.2681, 0.0)
+SCENARIO = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / "s1_n3.toml"
+
+
+def gpi(east: float, north: float, v_east: float, v_north: float, hdg_cdeg: int = 0) -> object:
+    point = frames.enu_to_geodetic(east, north, 20.0, ORIGIN)
+    return dialect.MAVLink_global_position_int_message(
+        1234, frames.deg_to_e7(point.lat_deg), frames.deg_to_e7(point.lon_deg),
+        round(point.alt_m * 1000), 20_000, round(v_north * 100), round(v_east * 100), 0, hdg_cdeg,
+    )  # fmt: skip
+
+
+def test_position_fix_to_mission_frame() -> None:
+    fix = position_fix(gpi(120.0, -35.0, 3.0, 4.0))
+    assert fix is not None
+    state = own_state(fix, None, ORIGIN)
+    assert state.x == pytest.approx(120.0, abs=0.02)
+    assert state.y == pytest.approx(-35.0, abs=0.02)
+    assert state.up == pytest.approx(20.0, abs=0.01)
+    assert (state.vx, state.vy, state.speed) == pytest.approx((3.0, 4.0, 5.0))
+    assert state.heading == pytest.approx(math.atan2(4.0, 3.0))
+
+
+def test_hovering_heading_comes_from_yaw() -> None:
+    fix = position_fix(gpi(0.0, 0.0, 0.0, 0.0, hdg_cdeg=9000))  # facing east in NED
+    assert fix is not None
+    assert own_state(fix, None, ORIGIN).heading == pytest.approx(0.0, abs=1e-9)
+    # ATTITUDE's yaw wins over hdg: yaw 0 = north = psi pi/2
+    assert own_state(fix, 0.0, ORIGIN).heading == pytest.approx(math.pi / 2)
+
+
+def test_position_fix_refuses_no_position() -> None:
+    msg = dialect.MAVLink_global_position_int_message(1, 0, 0, 0, 0, 0, 0, 0, 65535)
+    assert position_fix(msg) is None
+    bad = dialect.MAVLink_global_position_int_message(1, 1_000_000_000, 10, 0, 0, 0, 0, 0, 0)
+    assert position_fix(bad) is None  # latitude 100 deg
+
+
+def test_velocity_setpoint_is_ned_with_clockwise_yaw_rate() -> None:
+    msg = velocity_setpoint(3, 500, v_east=2.0, v_north=5.0, psi_rate=0.3)
+    assert (msg.vx, msg.vy, msg.vz) == (5.0, 2.0, -0.0)
+    assert msg.yaw_rate == pytest.approx(-0.3)
+    assert msg.coordinate_frame == dialect.MAV_FRAME_LOCAL_NED
+    assert msg.type_mask == VELOCITY_YAW_RATE_MASK
+    assert msg.target_system == 3 and msg.target_component == 1
+    mask = msg.type_mask
+    assert mask & 0b111 == 0b111 and mask & (0b111 << 3) == 0  # position ignored, velocity used
+    assert mask & dialect.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+    assert not mask & dialect.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+
+
+def test_setpoint_from_guidance_inputs() -> None:
+    ve, vn, rate = setpoint_from_inputs(5.0, 0.0, 2.0, 0.5, 0.2, 10.0)
+    assert math.hypot(ve, vn) == pytest.approx(5.4)
+    assert math.atan2(vn, ve) == pytest.approx(0.1)
+    assert rate == 0.5
+    ve, vn, _ = setpoint_from_inputs(1.0, 1.0, -50.0, 0.0, 0.2, 10.0)
+    assert (ve, vn) == (0.0, 0.0)  # never a negative speed
+    ve, vn, _ = setpoint_from_inputs(9.5, 0.0, 10.0, 0.0, 0.2, 10.0)
+    assert ve == pytest.approx(10.0)
+
+
+def test_mode_numbers() -> None:
+    assert custom_mode(Autopilot.ARDUPILOT, FlightMode.GUIDED) == 4
+    assert custom_mode(Autopilot.PX4, FlightMode.GUIDED) == 6 << 16
+    assert custom_mode(Autopilot.PX4, FlightMode.HOLD) == (4 << 16) | (3 << 24)
+    assert set_mode_params(Autopilot.PX4, FlightMode.LAND) == (1.0, 4.0, 6.0)
+    assert set_mode_params(Autopilot.ARDUPILOT, FlightMode.RTL)[:2] == (1.0, 6.0)
+
+
+def peer(agent_id: int, seq: int, x: float = 0.0, vx: float = 0.0) -> wire.StateMessage:
+    return wire.StateMessage(
+        agent_id, seq, 0, x, 0.0, 40.0, 14.0, 20.0, abs(vx), 0.0, vx, 0.0, "guiding"
+    )
+
+
+def test_peer_table_predicts_then_drops() -> None:
+    table = PeerTable(own_id=1, stale_after_s=1.0, drop_after_s=3.0)
+    table.update(peer(2, 1, x=10.0, vx=2.0), heard_s=10.0)
+    table.update(peer(3, 1, x=50.0), heard_s=10.0)
+    table.update(peer(1, 5, x=99.0), heard_s=10.0)  # own id never enters
+    view = table.view(10.5)
+    assert list(view.ids) == [2, 3]
+    assert view.positions[0, 0] == pytest.approx(11.0)  # extrapolated by the age
+    assert not view.stale.any()
+    table.update(peer(3, 2, x=50.0), heard_s=12.0)
+    view = table.view(12.5)
+    assert view.stale.tolist() == [True, False]
+    assert view.positions[0, 0] == pytest.approx(15.0)
+    view = table.view(13.5)
+    assert list(view.ids) == [3] and table.dropped_total == 1
+    table.update(peer(3, 1, x=0.0), heard_s=13.6)  # out of order: ignored
+    assert table.view(13.6).positions[0, 0] == pytest.approx(50.0)
+
+
+@pytest.fixture(scope="module")
+def spec() -> MissionSpec:
+    return MissionSpec.from_scenario(load_scenario(SCENARIO))
+
+
+def test_mission_wire_round_trip(spec: MissionSpec) -> None:
+    payload = wire.encode_mission(spec.to_wire())
+    again = MissionSpec.from_wire(wire.decode_mission(payload))
+    assert again.params == spec.params
+    assert np.array_equal(again.mission.obstacles, spec.mission.obstacles)
+    assert again.origin == spec.origin and again.altitude_m == spec.altitude_m
+
+
+def test_guidance_step_flies_towards_target_and_reports_arrival(spec: MissionSpec) -> None:
+    guidance = Guidance(1, spec)
+    fix = PositionFix(0, frames.enu_to_geodetic(500.0, 100.0, 20.0, ORIGIN), 20.0, (5.0, 0, 0), 0)
+    own = own_state(fix, 0.0, ORIGIN)
+    table = PeerTable(1, 1.0, 3.0)
+    table.update(peer(2, 1, x=540.0), 0.0)
+    decision = guidance.step(own, table.view(0.0))
+    assert decision.result is not None and not decision.arrived
+    assert decision.v_north > abs(decision.v_east)  # the target is north
+    assert 2 in decision.neighbour_ids
+    near = PositionFix(0, frames.enu_to_geodetic(500.0, 890.0, 20.0, ORIGIN), 20.0, (5, 0, 0), 0)
+    assert guidance.step(own_state(near, 0.0, ORIGIN), PeerTable(1, 1.0, 3.0).view(0)).arrived
+
+
+def test_cli_refuses_bad_flags(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    parser = build_parser()
+    base = ["--mavlink", "udpout:127.0.0.1:5760"]
+    for argv, message in [
+        (["--id", "0", *base], "--id"),
+        (["--id", "251", *base], "--id"),
+        (["--id", "1", *base, "--swarm", "a/b"], "--swarm"),
+        (["--id", "1", *base, "--zenoh-mode", "client"], "client mode"),
+        (["--id", "1", *base, "--zenoh-connect", "nowhere"], "endpoint"),
+        (["--id", "1", *base, "--peer-stale", "5", "--peer-drop", "1"], "--peer-drop"),
+        (["--id", "1", *base, "--stream-rate", "2"], "--stream-rate"),
+        (["--id", "1", *base, "--telemetry-timeout", "nan"], "--telemetry-timeout"),
+        (["--id", "1", *base, "--mission", str(tmp_path / "missing.toml")], "--mission"),
+    ]:
+        with pytest.raises(CliError, match=message.replace("-", r"\-")):
+            config_from_args(parser.parse_args(argv))
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\nduration_s = 10.0\ntarget = [0.0, 0.0]\narrival_radius_m = -1.0\n')
+    assert main(["--id", "1", *base, "--mission", str(bad)]) == 2
+    assert "swarm-agent: --mission" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--mavlink", "x"])  # --id missing
+
+
+def test_cli_builds_config() -> None:
+    args = build_parser().parse_args(
+        ["--id", "3", "--mavlink", "udpout:127.0.0.1:5780", "--mission", str(SCENARIO),
+         "--zenoh-listen", "tcp/127.0.0.1:7001", "--zenoh-connect", "tcp/127.0.0.1:7002",
+         "--abort-action", "rtl"]
+    )  # fmt: skip
+    config = config_from_args(args)
+    assert config.agent_id == 3 and config.vehicle_id == 3
+    assert config.mission is not None and config.mission.name == "s1_n3"
+    assert config.bus.connect == ("tcp/127.0.0.1:7002",)
+    assert config.abort_action == "rtl"
+
+
+def moving(v_east: float, v_north: float) -> OwnState:
+    fix = PositionFix(0, ORIGIN, 20.0, (v_north, v_east, 0.0), None)
+    return own_state(fix, None, ORIGIN)
+
+
+def test_shaper_integrates_on_its_own_setpoints_and_rebases_on_drift() -> None:
+    shaper = SetpointShaper(dt=0.2, speed_max=10.0, integrate=True)
+    # A lagging vehicle (still at 5 m/s) keeps receiving the acceleration asked for.
+    speeds = [math.hypot(*shaper(moving(5.0, 0.0), 2.0, 0.0)[:2]) for _ in range(3)]
+    assert speeds == pytest.approx([5.4, 5.8, 6.2])
+    # More than rebase_error_mps apart: start again from the measurement.
+    ve, vn, _ = shaper(moving(0.0, 3.0), 0.0, 0.0)
+    assert (ve, vn) == pytest.approx((0.0, 3.0), abs=1e-9) and shaper.rebases == 1
+    measured = SetpointShaper(dt=0.2, speed_max=10.0, integrate=False)
+    again = [math.hypot(*measured(moving(5.0, 0.0), 2.0, 0.0)[:2]) for _ in range(3)]
+    assert again == pytest.approx([5.4, 5.4, 5.4])

@@ -1,0 +1,180 @@
+"""End to end on loopback: a real `sitl-fleet` and one real `swarm-agent` process per vehicle,
+flying scenario s1_n3, watched through the vehicles' own telemetry (the truth) and the bus.
+Every process is started by the harness and ended by its pid; every wait has a deadline."""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from agent import wire
+from agent.bus import Bus, BusSettings
+from agent.loop import MissionSpec
+from agent.testing import SwarmRun, flood, free_port
+from gcs.scenario import Scenario, load_scenario
+
+pytestmark = pytest.mark.slow
+
+SCENARIO_PATH = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / "s1_n3.toml"
+SPEEDUP = 5.0
+PREFLIGHT_DEADLINE_S = 40.0
+RUN_DEADLINE_S = 90.0
+ALL = {1, 2, 3}
+
+
+@pytest.fixture(scope="module")
+def scenario() -> Scenario:
+    return load_scenario(SCENARIO_PATH)
+
+
+def swarm_run(tmp_path: Path, name: str, scenario: Scenario, **options: Any) -> SwarmRun:
+    return SwarmRun(tmp_path, name, scenario, SCENARIO_PATH, SPEEDUP, **options)
+
+
+def assert_arrived_safely(run: SwarmRun, ids: set[int]) -> None:
+    w = run.watch
+    print(f"min separation {w.min_separation_m:.2f} m, clearance {w.min_clearance_m:.2f} m")
+    assert run.centroid_distance(ids) <= run.scenario.arrival_radius_m + 5.0
+    assert w.min_separation_m >= 2.0 * run.scenario.params.aircraft_radius_m
+    assert w.min_clearance_m >= 0.0  # edge to edge: no body touched an obstacle
+
+
+def test_three_agents_fly_s1_n3_to_arrival_then_abort(tmp_path: Path, scenario: Scenario) -> None:
+    with swarm_run(tmp_path, "e2e_clean", scenario, agent_args=("--abort-action", "land")) as run:
+        run.until(lambda: run.all_status("guiding"), PREFLIGHT_DEADLINE_S, "preflight")
+        run.until(lambda: run.all_status("arrived"), RUN_DEADLINE_S, "arrival")
+        for _ in range(10):
+            run.pump()
+        assert_arrived_safely(run, ALL)
+        # The agents' mission-frame positions agree with the vehicles' own telemetry.
+        for k, state in run.watch.states.items():
+            x, y, _ = run.watch.positions[k]
+            assert math.hypot(state.x - x, state.y - y) < 2.0
+        diags = run.watch.diags
+        assert all(not d.fallback and sum(d.rejected.values()) == 0 for d in diags.values())
+        assert len(run.watch.tick_ms) > 300
+        print("tick_ms p99", np.percentile(run.watch.tick_ms, 99))
+        # Abort from the GCS: every agent flies its configured action (land).
+        abort = wire.encode_command(wire.CommandMessage("abort"))
+        run.observer.put_raw(wire.command_key(run.swarm), abort)
+        run.until(lambda: run.all_status("aborted"), 5.0, "abort")
+        run.until(lambda: all(p[2] < 0.3 for p in run.watch.positions.values()), 20.0, "landing")
+        run.stop_agents()
+        assert all(p.returncode == 0 for p in run.agents.values())
+        assert all("stopped after" in run.log(k) for k in run.agents)
+        run.until(lambda: run.all_status("stopped"), 5.0, "stopped states")
+
+
+def test_agent_flies_on_and_drops_a_killed_peer(tmp_path: Path, scenario: Scenario) -> None:
+    with swarm_run(tmp_path, "e2e_kill", scenario) as run:
+        run.until(lambda: run.all_status("guiding"), PREFLIGHT_DEADLINE_S, "preflight")
+        start = {k: s.time_boot_ms for k, s in run.watch.states.items()}
+        run.until(
+            lambda: all(s.time_boot_ms > start[k] + 30_000 for k, s in run.watch.states.items()),
+            30.0, "30 s of flight",
+        )  # fmt: skip
+        # Kill the rearmost agent: its vehicle then holds (GUIDED timeout) behind the others.
+        victim = min(run.watch.positions, key=lambda k: run.watch.positions[k][1])
+        survivors = ALL - {victim}
+        run.kill_agent(victim)
+        killed_at = {k: run.watch.states[k].time_boot_ms for k in survivors}
+        run.until(
+            lambda: all(
+                run.watch.diags[k].time_boot_ms > killed_at[k] + 4_000
+                and victim not in run.watch.diags[k].visible_neighbours
+                for k in survivors
+            ),
+            30.0, "survivors dropping the killed peer",
+        )  # fmt: skip
+        run.until(lambda: run.all_status("arrived", survivors), RUN_DEADLINE_S, "arrival")
+        assert_arrived_safely(run, survivors)
+
+
+def test_garbage_flood_leaves_the_swarm_flying(tmp_path: Path, scenario: Scenario) -> None:
+    with swarm_run(tmp_path, "e2e_flood", scenario) as run:
+        attacker = Bus(
+            BusSettings(
+                listen=(f"tcp/127.0.0.1:{free_port()}",),
+                connect=tuple(run.endpoint(k) for k in ALL),
+            ),
+            run.swarm, 249, time.monotonic, 3.0,
+        )  # fmt: skip
+        stop = threading.Event()
+        sent: list[int] = []
+        thread = threading.Thread(
+            target=lambda: sent.append(
+                flood(attacker, run.swarm, sorted(ALL), stop, lambda: dict(run.watch.states),
+                      np.random.default_rng(3))
+            ),
+            daemon=True,
+        )  # fmt: skip
+        try:
+            run.until(lambda: run.all_status("guiding"), PREFLIGHT_DEADLINE_S, "preflight")
+            thread.start()
+            run.until(lambda: run.all_status("arrived"), RUN_DEADLINE_S, "arrival under flood")
+        finally:
+            stop.set()
+            thread.join(timeout=5)
+            attacker.close()
+        assert sent and sent[0] > 2000  # about 500/s: 30 times the swarm's own state traffic
+        assert_arrived_safely(run, ALL)
+        for k in ALL:
+            rejected = run.watch.diags[k].rejected
+            print(k, "rejected", rejected, "missed", run.watch.diags[k].missed_deadlines)
+            for reason in ("malformed", "spoofed_own_id", "version", "non_finite", "wrong_kind"):
+                assert rejected.get(reason, 0) > 0, (k, rejected)
+            assert rejected.get("replay", 0) + rejected.get("seq_jump", 0) > 0, (k, rejected)
+        assert all(not d.fallback for d in run.watch.diags.values())
+
+
+def test_lone_agent_mission_from_bus_failsafe_and_sigterm_hold(
+    tmp_path: Path, scenario: Scenario
+) -> None:
+    """One agent started without --mission waits for it on the bus; with no peers (the bus
+    silent) it flies alone; telemetry stopping (the fleet paused by SIGSTOP) stops its
+    commanding until telemetry returns; SIGTERM mid-flight exits cleanly, vehicle holding."""
+    alone = replace(scenario, swarm=replace(scenario.swarm, n=1))
+    with swarm_run(tmp_path, "e2e_alone", alone, mission_file=False) as run:
+        mission = wire.encode_mission(MissionSpec.from_scenario(scenario).to_wire())
+        run.observer.put_raw(wire.mission_key(run.swarm), b"not a mission")
+
+        def published_and_flying() -> bool:
+            if run.watch.status.get(1) in (None, "waiting_mission"):
+                run.observer.put_raw(wire.mission_key(run.swarm), mission)  # as a GCS repeats it
+            return run.all_status("guiding")
+
+        run.until(published_and_flying, PREFLIGHT_DEADLINE_S, "mission and preflight")
+        assert "mission refused" not in run.log(1)
+        t0 = run.watch.states[1].time_boot_ms
+        run.until(lambda: run.watch.states[1].time_boot_ms > t0 + 10_000, 10.0, "flight")
+        assert run.watch.states[1].speed > 2.0
+        fleet = run.fleet.proc
+        assert fleet is not None
+        fleet.send_signal(signal.SIGSTOP)
+        try:
+            run.until(lambda: run.all_status("failsafe_telemetry"), 10.0, "telemetry failsafe")
+        finally:
+            fleet.send_signal(signal.SIGCONT)
+        run.until(lambda: run.all_status("guiding"), 10.0, "guidance resumed")
+        run.stop_agents()
+        assert run.agents[1].returncode == 0
+        run.until(lambda: run.all_status("stopped"), 5.0, "stopped state")
+        held = run.watch.states[1]  # published right after the hold was sent: the hold point
+        t1 = time.monotonic()
+        run.until(lambda: time.monotonic() - t1 > 10.0 / SPEEDUP, 15.0, "10 vehicle s of hold")
+        x1, y1, _ = run.watch.positions[1]
+        t2 = time.monotonic()
+        run.until(lambda: time.monotonic() - t2 > 5.0 / SPEEDUP, 15.0, "5 more vehicle s")
+        x2, y2, _ = run.watch.positions[1]
+        # Stopped from about 5 m/s it brakes, comes back to the hold point and stays there.
+        assert math.hypot(x1 - held.x, y1 - held.y) < 1.5
+        assert math.hypot(x2 - x1, y2 - y1) < 0.3
+        assert run.watch.min_clearance_m >= 0.0

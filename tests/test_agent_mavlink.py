@@ -1,0 +1,136 @@
+"""The agent's MAVLink adapter against a real `sitl-fleet` process over UDP loopback."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from agent import frames
+from agent.mavlink_link import FlightMode, LinkError, MavlinkLink, Message, own_state
+from sitl.testing import FleetProcess
+
+ORIGIN = frames.GeoPoint(40.8518, 14.2681, 0.0)
+OFFSET = (30.0, 40.0)  # the vehicle's home, east/north of the mission origin
+SPEEDUP = 10.0
+
+
+@pytest.fixture
+def fleet(tmp_path: Path) -> Iterator[FleetProcess]:
+    positions = tmp_path / "positions.txt"
+    positions.write_text(f"{OFFSET[0]},{OFFSET[1]}\n")
+    args = [
+        "--n", "1", "--base-port", "0", "--speedup", str(SPEEDUP), "--ready-after", "4",
+        "--home", f"{ORIGIN.lat_deg},{ORIGIN.lon_deg},{ORIGIN.alt_m}",
+        "--positions", str(positions),
+    ]  # fmt: skip
+    with FleetProcess(args) as proc:
+        yield proc
+
+
+@pytest.fixture
+def link(fleet: FleetProcess) -> Iterator[MavlinkLink]:
+    host, port = fleet.addresses[1]
+    mav = MavlinkLink(f"udpout:{host}:{port}", target_system=1, source_system=1)
+    try:
+        yield mav
+    finally:
+        mav.close()
+
+
+def collect(link: MavlinkLink, vehicle_s: float, timeout_s: float = 10.0) -> list[Message]:
+    """Messages received while the vehicle's clock advances by vehicle_s."""
+    assert link.fix is not None
+    end = link.fix.time_boot_ms + vehicle_s * 1000
+    out: list[Message] = []
+    deadline = time.monotonic() + timeout_s
+    while link.fix.time_boot_ms < end:
+        assert time.monotonic() < deadline, "vehicle time did not advance"
+        out.extend(link.poll(0.05))
+    return out
+
+
+def fly(link: MavlinkLink, v_east: float, v_north: float, rate: float, vehicle_s: float) -> None:
+    assert link.fix is not None
+    end = link.fix.time_boot_ms + vehicle_s * 1000
+
+    def streaming() -> None:
+        link.send_velocity(v_east, v_north, rate)
+
+    link.wait(lambda: link.fix is not None and link.fix.time_boot_ms >= end, 10.0, "t", streaming)
+
+
+def take_off(link: MavlinkLink, alt: float) -> None:
+    link.wait_heartbeat(5.0)
+    link.request_streams(20.0, 5.0)
+    link.set_mode(FlightMode.GUIDED, 10.0)
+    link.arm(5.0)
+    link.takeoff(alt, 5.0)
+    link.wait(lambda: link.fix is not None and link.fix.relative_alt_m >= alt - 0.3, 10.0,
+              "altitude", lambda: None)  # fmt: skip
+
+
+def test_heartbeat_streams_and_frames_agree_with_sitl(link: MavlinkLink) -> None:
+    hb = link.wait_heartbeat(5.0)
+    assert hb.autopilot is not None and hb.autopilot.value == "ardupilot"
+    assert not hb.armed
+    link.request_streams(20.0, 5.0)
+    msgs = collect(link, 2.0)
+    positions = [m for m in msgs if m.get_type() == "GLOBAL_POSITION_INT"]
+    attitudes = [m for m in msgs if m.get_type() == "ATTITUDE"]
+    assert len(positions) >= 2 * 15 and len(attitudes) >= 2 * 15  # asked 20 Hz, >= 10 needed
+    local = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"][-1]
+    assert link.fix is not None
+    state = own_state(link.fix, link.yaw, ORIGIN)
+    # The mission frame from the geodetic fix = the vehicle's local NED about its home + home.
+    assert state.x == pytest.approx(OFFSET[0] + local.y, abs=0.05)
+    assert state.y == pytest.approx(OFFSET[1] + local.x, abs=0.05)
+    assert state.heading == pytest.approx(math.pi / 2, abs=1e-3)  # SITL starts facing north
+
+
+def test_request_data_stream_fallback_gives_the_rate(link: MavlinkLink) -> None:
+    link.wait_heartbeat(5.0)
+    link.request_streams(20.0, 5.0, legacy=True)
+    msgs = collect(link, 2.0)
+    assert sum(m.get_type() == "GLOBAL_POSITION_INT" for m in msgs) >= 2 * 15
+    assert sum(m.get_type() == "ATTITUDE" for m in msgs) >= 2 * 15
+
+
+def test_guided_is_retried_until_the_ekf_is_ready_then_flies_the_right_way(
+    link: MavlinkLink,
+) -> None:
+    take_off(link, 10.0)
+    assert link.counters["refused"] >= 1  # GUIDED refused before the EKF was ready
+    assert link.heartbeat is not None and link.heartbeat.armed and link.heartbeat.custom_mode == 4
+    assert link.fix is not None
+    start = own_state(link.fix, link.yaw, ORIGIN)
+    yaw0 = link.yaw
+    fly(link, 4.0, 0.0, 0.5, 3.0)  # east, turning counter-clockwise
+    moved = own_state(link.fix, link.yaw, ORIGIN)
+    assert moved.x - start.x > 6.0
+    assert abs(moved.y - start.y) < 1.0
+    assert moved.heading == pytest.approx(0.0, abs=0.1)  # course east
+    assert yaw0 is not None and link.yaw is not None
+    assert frames.wrap_pi(link.yaw - yaw0) < -0.5  # CCW psi rate = yaw decreasing (NED)
+    fly(link, 0.0, 4.0, 0.0, 3.0)
+    north = own_state(link.fix, link.yaw, ORIGIN)
+    assert north.y - moved.y > 6.0
+    assert north.up == pytest.approx(10.0, abs=0.5)  # altitude held with vz = 0
+    link.hold()  # at the point where it is now
+    collect(link, 8.0)  # beyond GUIDED's 3 s velocity timeout: the point target holds
+    still = own_state(link.fix, link.yaw, ORIGIN)
+    assert math.hypot(still.x - north.x, still.y - north.y) < 1.0
+    assert still.speed < 0.2
+    link.land(5.0)
+    link.wait(lambda: link.fix is not None and link.fix.relative_alt_m < 0.2, 10.0, "land",
+              lambda: None)  # fmt: skip
+
+
+def test_refused_command_fails_at_its_deadline(link: MavlinkLink) -> None:
+    link.wait_heartbeat(5.0)
+    link.request_streams(20.0, 5.0)
+    with pytest.raises(LinkError, match="not accepted"):
+        link.takeoff(10.0, timeout_s=1.5)  # disarmed: refused, retried, then given up

@@ -1,0 +1,229 @@
+"""The Zenoh bus adapter: real sessions on loopback (multicast scouting off, explicit tcp
+endpoints on free ports), the admission filter and its counters."""
+
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import replace
+
+import pytest
+
+from agent import wire
+from agent.bus import (
+    Bus,
+    BusConfigError,
+    BusSettings,
+    RateLimitedWarner,
+    StateFilter,
+    parse_endpoints,
+    zenoh_config,
+)
+
+SWARM = "bustest"
+DIAG = wire.DiagMessage(1, 0, 0, "guiding", 0.0, 0.0, "x", False, False, 0, (), (), 0)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def state(agent_id: int, seq: int, **changes: object) -> wire.StateMessage:
+    base = wire.StateMessage(
+        id=agent_id, seq=seq, time_boot_ms=1000 + seq, x=10.0 * agent_id, y=5.0, lat_deg=40.0,
+        lon_deg=14.0, alt_m=20.0, speed=5.0, heading=0.5, vx=4.4, vy=2.4, status="guiding",
+    )  # fmt: skip
+    return replace(base, **changes)  # type: ignore[arg-type]
+
+
+def wait_until(condition: Callable[[], bool], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise TimeoutError("condition not met before the deadline")
+        time.sleep(0.01)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@pytest.fixture
+def pair() -> Iterator[tuple[Bus, Bus]]:
+    pa, pb = free_port(), free_port()
+    a = Bus(
+        BusSettings(listen=(f"tcp/127.0.0.1:{pa}",)), SWARM, 1, time.monotonic, forget_after_s=5.0
+    )
+    b = Bus(
+        BusSettings(listen=(f"tcp/127.0.0.1:{pb}",), connect=(f"tcp/127.0.0.1:{pa}",)),
+        SWARM,
+        2,
+        time.monotonic,
+        forget_after_s=5.0,
+    )
+    try:
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+
+
+def exchange(sender: Bus, receiver: Bus, msg: wire.StateMessage) -> list[wire.StateMessage]:
+    """Publish until the receiver hears something (the link may still be coming up)."""
+    got: list[wire.StateMessage] = []
+
+    def heard() -> bool:
+        got.extend(s for s, _ in receiver.take_states())
+        return bool(got)
+
+    deadline = time.monotonic() + 10.0
+    while not heard():
+        assert time.monotonic() < deadline, "no state crossed the bus"
+        sender.publish_state(replace(msg, seq=msg.seq + len(got)))
+        msg = replace(msg, seq=msg.seq + 1)
+        time.sleep(0.02)
+    return got
+
+
+def test_config_from_flags_turns_multicast_off() -> None:
+    settings = BusSettings(listen=("tcp/127.0.0.1:7447",), connect=("tcp/127.0.0.1:7448",))
+    cfg = zenoh_config(settings)
+    assert cfg.get_json("scouting/multicast/enabled") == "false"
+    assert "tcp/127.0.0.1:7448" in cfg.get_json("connect/endpoints")
+    assert cfg.get_json("mode") == '"peer"'
+    default = zenoh_config(BusSettings())
+    assert default.get_json("mode") == '"peer"'
+    with pytest.raises(BusConfigError):
+        BusSettings(mode="client")
+    with pytest.raises(BusConfigError):
+        BusSettings(connect=("localhost",))
+    assert parse_endpoints(["tcp/a:1,tcp/b:2", "tcp/c:3"]) == ("tcp/a:1", "tcp/b:2", "tcp/c:3")
+
+
+def test_two_sessions_exchange_states_both_ways(pair: tuple[Bus, Bus]) -> None:
+    a, b = pair
+    got_b = exchange(a, b, state(1, 0))
+    assert got_b[0].id == 1 and got_b[0].x == 10.0
+    got_a = exchange(b, a, state(2, 0))
+    assert got_a[0].id == 2
+    # Own publications are not heard back as peers (nor counted as spoofs).
+    assert all(s.id != 1 for s, _ in a.take_states())
+    assert a.rejected().get("spoofed_own_id", 0) == 0
+
+
+def test_hostile_payloads_are_rejected_and_counted(pair: tuple[Bus, Bus]) -> None:
+    a, b = pair
+    exchange(a, b, state(1, 0))  # link up
+    key1 = wire.state_key(SWARM, 1)
+    good = wire.encode_state(state(1, 100))
+    nan = good.replace(b'"x":10.0', b'"x":NaN')
+    hostile = [
+        (key1, b"\x00\x01garbage"),
+        (key1, good[: len(good) // 2]),
+        (key1, nan),
+        (key1, good.replace(b'"v":1', b'"v":99')),
+        (key1, wire.encode_state(state(1, 101, x=5e6))),
+        (wire.state_key(SWARM, 2), wire.encode_state(state(2, 1))),  # claims b's own id
+        (wire.state_key(SWARM, 7), wire.encode_state(state(1, 102))),  # key says 7, body 1
+        (key1, wire.encode_diag(DIAG)),
+    ]
+    for key, payload in hostile:
+        a.put_raw(key, payload)
+    a.publish_state(state(1, 200))
+    a.publish_state(state(1, 199))  # out of order
+    a.publish_state(state(1, 200))  # replay
+    a.publish_state(state(1, 201, x=-3.0))  # sentinel
+    seen: list[wire.StateMessage] = []
+
+    def sentinel() -> bool:
+        seen.extend(s for s, _ in b.take_states())
+        return any(s.seq == 201 for s in seen)
+
+    wait_until(sentinel, 10.0)
+    rejected = b.rejected()
+    assert rejected["malformed"] == 2
+    assert rejected["non_finite"] == 1
+    assert rejected["version"] == 1
+    assert rejected["out_of_range"] == 1
+    assert rejected["spoofed_own_id"] == 1
+    assert rejected["key_mismatch"] == 1
+    assert rejected["wrong_kind"] == 1
+    assert rejected["replay"] == 2
+    assert [s.seq for s in seen if s.seq >= 100] == [200, 201]
+    assert all(math.isfinite(s.x) for s in seen)
+
+
+def test_mission_and_commands_cross_the_bus(pair: tuple[Bus, Bus]) -> None:
+    a, b = pair
+    exchange(a, b, state(1, 0))
+    mission = wire.MissionMessage("m1", (1.0, 2.0), (), 30.0, (40.0, 14.0, 0.0), 20.0)
+    a.put_raw(wire.mission_key(SWARM), b"garbage")
+    a.put_raw(wire.command_key(SWARM), wire.encode_command(wire.CommandMessage("abort", 9)))
+    a.put_raw(wire.command_key(SWARM), wire.encode_command(wire.CommandMessage("abort", 2)))
+    a.put_raw(wire.mission_key(SWARM), wire.encode_mission(mission))
+    wait_until(lambda: b.mission() is not None, 10.0)
+    assert b.mission() == mission
+    wait_until(lambda: bool(b._commands), 5.0)
+    assert b.take_commands() == [wire.CommandMessage("abort", 2)]  # not the one for agent 9
+    assert b.rejected()["mission_malformed"] == 1
+
+
+def test_filter_replay_window_and_restart() -> None:
+    clock = Clock()
+    f = StateFilter(own_id=1, clock=clock, forget_after_s=3.0)
+    key = wire.state_key("s", 2)
+    assert f.admit(key, wire.encode_state(state(2, 10))) is not None
+    assert f.admit(key, wire.encode_state(state(2, 10))) is None
+    assert f.admit(key, wire.encode_state(state(2, 3))) is None
+    clock.now = 2.0
+    assert f.admit(key, wire.encode_state(state(2, 11))) is not None
+    assert f.admit(key, wire.encode_state(state(2, 10**9))) is None  # forged jump
+    assert f.admit(key, wire.encode_state(state(2, 12))) is not None  # the real sender goes on
+    clock.now = 5.5  # silent for longer than forget_after_s: a restarted agent may start over
+    assert f.admit(key, wire.encode_state(state(2, 0))) is not None
+    assert f.rejected == {"replay": 2, "seq_jump": 1}
+    assert f.accepted == 4
+
+
+def test_warnings_are_rate_limited(caplog: pytest.LogCaptureFixture) -> None:
+    clock = Clock()
+    warner = RateLimitedWarner(logging.getLogger("t"), clock, interval_s=5.0)
+    with caplog.at_level(logging.WARNING):
+        results = [warner.warn("malformed", "x") for _ in range(1000)]
+        clock.now = 6.0
+        results.append(warner.warn("malformed", "x"))
+        results.append(warner.warn("replay", "y"))
+    assert results.count(True) == 3
+    assert "+999 more" in caplog.records[1].getMessage()
+
+
+def test_client_mode_through_a_listening_node() -> None:
+    # No zenohd here: a listening peer stands in for the router a client connects to.
+    port = free_port()
+    with (
+        Bus(BusSettings(listen=(f"tcp/127.0.0.1:{port}",)), SWARM, 1, time.monotonic, 5.0) as hub,
+        Bus(
+            BusSettings(mode="client", connect=(f"tcp/127.0.0.1:{port}",)),
+            SWARM, 2, time.monotonic, 5.0,
+        ) as client,
+    ):  # fmt: skip
+        assert exchange(client, hub, state(2, 0))[0].id == 2
+
+
+def test_client_mode_without_a_router_fails_fast() -> None:
+    began = time.monotonic()
+    with pytest.raises(BusConfigError, match="cannot open"):
+        Bus(
+            BusSettings(mode="client", connect=(f"tcp/127.0.0.1:{free_port()}",)),
+            SWARM, 2, time.monotonic, 5.0,
+        )  # fmt: skip
+    assert time.monotonic() - began < 15.0
