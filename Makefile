@@ -36,6 +36,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_mpc.py
 	$(PY) benchmarks/bench_scenarios.py
 	$(PY) benchmarks/bench_sitl.py
+	$(PY) benchmarks/bench_agent.py
 
 clean:
 	rm -rf $(VENV) runs .mypy_cache .pytest_cache .ruff_cache
