@@ -11,10 +11,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
-import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -26,18 +23,15 @@ import numpy as np
 
 from agent import frames, wire
 from agent.bus import Bus, BusSettings
+from gcs.launch import GCS_SLOT, SwarmLauncher, free_port
 from gcs.metrics import obstacle_clearances
-from gcs.scenario import Scenario, initial_states
+from gcs.scenario import Scenario
 from sitl.testing import FleetProcess, UdpClient
+
+__all__ = ["SwarmRun", "Watch", "flood", "free_port", "read_rss_mb"]
 
 OBSERVER_ID = 250
 """Bus id of the watching session (no agent uses it)."""
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass
@@ -58,7 +52,8 @@ class Watch:
 
 
 class SwarmRun:
-    """sitl-fleet + one agent per vehicle + an observer on the bus; a context manager."""
+    """sitl-fleet + one agent per vehicle (`gcs.launch.SwarmLauncher`) + an observer on the bus;
+    a context manager."""
 
     def __init__(
         self,
@@ -77,17 +72,29 @@ class SwarmRun:
         self.mission_file = mission_file
         """False: agents start without --mission and wait for it on the bus."""
         self.n = scenario.swarm.n
-        lat, lon, alt = scenario.geo.origin
-        self.origin = frames.GeoPoint(lat, lon, alt)
+        self.launcher = SwarmLauncher(
+            workdir, swarm, scenario, speedup, seed,
+            mission_path=scenario_path if mission_file else None, agent_args=agent_args,
+        )  # fmt: skip
+        self.origin = self.launcher.origin
         self.watch = Watch()
-        self.agents: dict[int, subprocess.Popen[bytes]] = {}
-        self.ended: set[int] = set()
-        """Agents ended on purpose (killed or stopped)."""
-        self.ports = {k: free_port() for k in range(self.n + 1)}  # 0: the observer
         self._stack = contextlib.ExitStack()
 
+    @property
+    def agents(self) -> dict[int, subprocess.Popen[bytes]]:
+        return self.launcher.agents
+
+    @property
+    def ended(self) -> set[int]:
+        """Agents ended on purpose (killed or stopped)."""
+        return self.launcher.ended
+
+    @property
+    def fleet(self) -> FleetProcess:
+        return self.launcher.fleet
+
     def endpoint(self, k: int) -> str:
-        return f"tcp/127.0.0.1:{self.ports[k]}"
+        return self.launcher.endpoint(k)
 
     def __enter__(self) -> SwarmRun:
         try:
@@ -101,20 +108,11 @@ class SwarmRun:
         self._stack.close()
 
     def _start(self) -> None:
-        starts = initial_states(self.scenario, self.seed)[:, :2]
-        positions = self.workdir / "positions.txt"
-        positions.write_text("".join(f"{e},{n}\n" for e, n in starts))
-        o = self.origin
-        self.fleet = self._stack.enter_context(
-            FleetProcess(
-                ["--n", str(self.n), "--base-port", "0", "--speedup", str(self.speedup),
-                 "--ready-after", "2", "--home", f"{o.lat_deg},{o.lon_deg},{o.alt_m}",
-                 "--positions", str(positions)]
-            )
-        )  # fmt: skip
+        self._stack.enter_context(self.launcher)
+        self.launcher.start_fleet()
         self.observer = self._stack.enter_context(
             Bus(
-                BusSettings(listen=(self.endpoint(0),)),
+                BusSettings(listen=(self.endpoint(GCS_SLOT),)),
                 self.swarm,
                 OBSERVER_ID,
                 time.monotonic,
@@ -132,45 +130,20 @@ class SwarmRun:
         for client in self.truth.values():
             client.hello()
         self._stack.callback(self.stop_agents)
-        for k in range(1, self.n + 1):
-            self.start_agent(k)
+        self.launcher.start_agents()
 
     def start_agent(self, k: int) -> None:
-        host, port = self.fleet.addresses[k]
-        args = [
-            sys.executable, "-m", "agent.cli", "--id", str(k), "--mavlink", f"udpout:{host}:{port}",
-            "--swarm", self.swarm, "--zenoh-listen", self.endpoint(k), "--log-level", "INFO",
-            *self.agent_args,
-        ]  # fmt: skip
-        if self.mission_file:
-            args += ["--mission", str(self.scenario_path)]
-        for j in range(self.n + 1):
-            if j != k:
-                args += ["--zenoh-connect", self.endpoint(j)]
-        log = (self.workdir / f"agent{k}.log").open("wb")
-        self._stack.callback(log.close)
-        self.agents[k] = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
+        self.launcher.start_agent(k)
 
     def stop_agents(self) -> None:
         """SIGTERM every agent still running (by pid) and wait; kill any that hangs."""
-        self.ended.update(self.agents)
-        for proc in self.agents.values():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in self.agents.values():
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=10)
+        self.launcher.stop_agents()
 
     def kill_agent(self, k: int) -> None:
-        self.ended.add(k)
-        self.agents[k].kill()
-        self.agents[k].wait(timeout=10)
+        self.launcher.kill_agent(k)
 
     def log(self, k: int) -> str:
-        return (self.workdir / f"agent{k}.log").read_text(errors="replace")
+        return self.launcher.log(k)
 
     def _on_diag(self, sample: Any) -> None:
         try:

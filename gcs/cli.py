@@ -3,8 +3,13 @@
     swarm-gcs sim SCENARIO.toml [--seed S] [--runs K] [--out DIR] [--jobs J] [--solver NAME]
     swarm-gcs figures DIR
     swarm-gcs packing [--sizes 5 10 20 30 50] [--seeds K] [--out DIR]
+    swarm-gcs run SCENARIO.toml [--seed S] [--out DIR] [--speedup K] [--json]
 
-Exit codes: 0 job finished; 2 bad input (unreadable or invalid scenario, bad flags).
+Exit codes: 0 job finished (for `run`: mission complete, the swarm arrived); 2 bad input
+(unreadable or invalid scenario, bad flags); `run` only: 3 aborted by the user (Ctrl-C),
+4 collision (between vehicles or with an obstacle; wins over every other ending),
+5 lost vehicle (MAVLink silent or an agent process died), 6 timeout (duration_s reached, or
+preflight not done in time).
 """
 
 from __future__ import annotations
@@ -28,6 +33,17 @@ from gcs.scenario import Scenario, load_defaults, load_scenario
 
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
+EXIT_ABORTED = 3
+EXIT_COLLISION = 4
+EXIT_LOST_VEHICLE = 5
+EXIT_TIMEOUT = 6
+LIVE_EXIT_CODES = {
+    "arrived": EXIT_OK,
+    "aborted": EXIT_ABORTED,
+    "collision": EXIT_COLLISION,
+    "lost_vehicle": EXIT_LOST_VEHICLE,
+    "timeout": EXIT_TIMEOUT,
+}
 
 
 def run_name(scenario: Scenario, seed: int) -> str:
@@ -202,6 +218,31 @@ def cmd_packing(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from gcs.live import run_live
+
+    scenario = load_scenario(Path(args.scenario))
+    if not args.speedup > 0.0:
+        raise ConfigError("--speedup must be positive")
+    out_dir = Path(args.out)
+    # With --json stdout carries only the summary; the live status goes to stderr.
+    status = sys.stderr if args.json else sys.stdout
+    summary = run_live(scenario, args.seed, out_dir, args.speedup, status_out=status)
+    result: dict[str, Any] = {"runs": [summary], "aggregate": aggregate([summary])}
+    summary_path = out_dir / "summary.json"
+    summary_path.write_text(json.dumps(result, indent=2) + "\n")
+    print(
+        f"{scenario.name}: mission ended: {summary['outcome']} ({summary['reason']}); "
+        f"collisions uav={summary['collisions_uav']} obstacle={summary['collisions_obstacle']}, "
+        f"min separation={_fmt(summary['min_separation_m'])} m",
+        file=status,
+    )
+    print(f"summary: {summary_path}; replay with: rerun {out_dir / 'run.rrd'}", file=status)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    return LIVE_EXIT_CODES[summary["outcome"]]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="swarm-gcs", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -237,6 +278,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     packing.add_argument("--out", default="runs/packing", help="output directory")
     packing.set_defaults(handler=cmd_packing)
+
+    run = sub.add_parser("run", help="fly a scenario live: sitl-fleet + swarm-agent processes")
+    run.add_argument("scenario", help="scenario TOML file (see configs/scenarios/)")
+    run.add_argument("--seed", type=int, default=0, help="seed of the start positions (default 0)")
+    run.add_argument("--out", default="runs/live", help="output directory (default runs/live)")
+    run.add_argument(
+        "--speedup", type=float, default=1.0, help="SITL time speed-up factor (default 1)"
+    )
+    run.add_argument("--json", action="store_true", help="also print the summary on stdout")
+    run.set_defaults(handler=cmd_run)
     return parser
 
 

@@ -191,29 +191,60 @@ def simulate(
         )
         metrics.observe_positions(trace, obstacles)
     sim_time = arrived_at if arrived_at is not None else (tick + 1) * dt
-    summary: dict[str, Any] = {
+    summary = run_summary(
+        scenario,
+        seed,
+        metrics,
+        sim_time_s=sim_time,
+        wall_time_s=wall_clock() - started,
+        arrived_at_s=arrived_at,
+        qp_slack_ticks=slack_ticks,
+        fallback_ticks=fallback_ticks,
+        qp_inaccurate_ticks=inaccurate_ticks,
+        solver_ms=solver_ms,
+        tick_ms=tick_ms,
+    )
+    return RunOutcome(summary=summary, final_states=states)
+
+
+def run_summary(
+    scenario: Scenario,
+    seed: int,
+    metrics: RunMetrics,
+    *,
+    sim_time_s: float,
+    wall_time_s: float,
+    arrived_at_s: float | None,
+    qp_slack_ticks: int,
+    fallback_ticks: int,
+    qp_inaccurate_ticks: int,
+    solver_ms: list[float],
+    tick_ms: list[float],
+) -> dict[str, Any]:
+    """One run's summary (the `runs` rows of summary.json), shared by the in-process simulator
+    and the live ground station so both report the same keys computed the same way."""
+    return {
         "scenario": scenario.name,
         "seed": seed,
-        "n": n,
-        "solver": params.solver,
-        "sim_time_s": sim_time,
-        "wall_time_s": wall_clock() - started,
-        "arrived": arrived_at is not None,
-        "time_to_target_s": arrived_at,
+        "n": scenario.swarm.n,
+        "solver": scenario.params.solver,
+        "sim_time_s": sim_time_s,
+        "wall_time_s": wall_time_s,
+        "arrived": arrived_at_s is not None,
+        "time_to_target_s": arrived_at_s,
         "collisions_uav": len(metrics.collided_pairs),
         "collisions_obstacle": len(metrics.obstacle_hits),
         "min_separation_m": _finite_or_none(metrics.min_separation_m),
         "min_obstacle_clearance_m": _finite_or_none(metrics.min_obstacle_clearance_m),
         "d_mean_final_m": _finite_or_none(metrics.d_mean_over_last(FINAL_WINDOW_S)),
         "max_subswarms": metrics.max_subswarms,
-        "qp_slack_ticks": slack_ticks,
+        "qp_slack_ticks": qp_slack_ticks,
         "fallback_ticks": fallback_ticks,
-        "qp_inaccurate_ticks": inaccurate_ticks,
+        "qp_inaccurate_ticks": qp_inaccurate_ticks,
         "mpc_solve_ms": percentiles_ms(solver_ms),
         "agent_tick_ms": percentiles_ms(tick_ms),
         **metrics.averages(),
     }
-    return RunOutcome(summary=summary, final_states=states)
 
 
 def _finite_or_none(value: float) -> float | None:

@@ -31,9 +31,14 @@ T = TypeVar("T")
 class FleetProcess:
     """A `sitl-fleet` child process; use as a context manager."""
 
-    def __init__(self, args: Sequence[str], startup_timeout_s: float = 15.0) -> None:
+    def __init__(
+        self, args: Sequence[str], startup_timeout_s: float = 15.0, new_session: bool = False
+    ) -> None:
+        """new_session: start the fleet in its own session, so a Ctrl-C meant for the parent
+        does not reach it (the parent then ends it by pid)."""
         self.args = [sys.executable, "-m", "sitl.cli", *args]
         self.startup_timeout_s = startup_timeout_s
+        self.new_session = new_session
         self.addresses: dict[int, tuple[str, int]] = {}
         self.proc: subprocess.Popen[str] | None = None
         self.output: list[str] = []
@@ -50,7 +55,11 @@ class FleetProcess:
     def start(self) -> None:
         n = _count_vehicles(self.args)
         self.proc = subprocess.Popen(
-            self.args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            self.args,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=self.new_session,
         )
         lines: queue.Queue[str] = queue.Queue()
         threading.Thread(target=self._pump, args=(self.proc, lines), daemon=True).start()

@@ -24,9 +24,9 @@ from gcs.scenario import Scenario, load_scenario
 pytestmark = pytest.mark.slow
 
 SCENARIO_PATH = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / "s1_n3.toml"
-SPEEDUP = 5.0
+SPEEDUP = 3.0  # wall-clock latency counts SPEEDUP times in vehicle time: keep margin
 PREFLIGHT_DEADLINE_S = 40.0
-RUN_DEADLINE_S = 90.0
+RUN_DEADLINE_S = 300.0 / SPEEDUP + 30.0
 ALL = {1, 2, 3}
 
 

@@ -1,0 +1,151 @@
+"""Starting a swarm on loopback: one `sitl-fleet` process (homes at the scenario's start positions
+about its geodetic origin) and one `swarm-agent` process per vehicle, each on explicit Zenoh
+endpoints (free loopback ports, no multicast scouting). Every child is ended by its own pid, and
+runs in its own session: a Ctrl-C at the terminal reaches only the parent, which then commands
+the swarm and ends the children itself.
+
+The fleet and the agents start in two steps so the caller can open its own bus session (on
+`endpoint(0)`, which every agent connects to) before the agents come up.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import socket
+import subprocess
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from agent import frames
+from gcs.scenario import Scenario, initial_states
+from sitl.testing import FleetProcess
+
+GCS_SLOT = 0
+"""Endpoint slot of the ground station's (or observer's) own bus session."""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class SwarmLauncher:
+    """sitl-fleet + one agent per vehicle; a context manager whose exit ends every child."""
+
+    def __init__(
+        self,
+        workdir: Path,
+        swarm: str,
+        scenario: Scenario,
+        speedup: float,
+        seed: int,
+        mission_path: Path | None = None,
+        agent_args: Sequence[str] = (),
+        ready_after_s: float = 2.0,
+    ) -> None:
+        """mission_path: passed to the agents as --mission; None: they wait for it on the bus."""
+        self.workdir, self.swarm, self.scenario = workdir, swarm, scenario
+        self.speedup, self.seed, self.mission_path = speedup, seed, mission_path
+        self.agent_args = tuple(agent_args)
+        self.ready_after_s = ready_after_s
+        self.n = scenario.swarm.n
+        lat, lon, alt = scenario.geo.origin
+        self.origin = frames.GeoPoint(lat, lon, alt)
+        self.agents: dict[int, subprocess.Popen[bytes]] = {}
+        self.ended: set[int] = set()
+        """Agents ended on purpose (killed or stopped)."""
+        self.ports = {k: free_port() for k in range(self.n + 1)}
+        self._fleet: FleetProcess | None = None
+        self._stack = contextlib.ExitStack()
+
+    def endpoint(self, k: int) -> str:
+        return f"tcp/127.0.0.1:{self.ports[k]}"
+
+    @property
+    def fleet(self) -> FleetProcess:
+        if self._fleet is None:
+            raise RuntimeError("the fleet is not started")
+        return self._fleet
+
+    @property
+    def addresses(self) -> dict[int, tuple[str, int]]:
+        """MAVLink UDP address of each vehicle, by system id."""
+        return self.fleet.addresses
+
+    def __enter__(self) -> SwarmLauncher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """End the agents, then the fleet (so no vehicle is left without its agent's hold)."""
+        self._stack.close()
+
+    def start_fleet(self) -> None:
+        starts = initial_states(self.scenario, self.seed)[:, :2]
+        positions = self.workdir / "positions.txt"
+        positions.write_text("".join(f"{e},{n}\n" for e, n in starts))
+        o = self.origin
+        self._fleet = self._stack.enter_context(
+            FleetProcess(
+                ["--n", str(self.n), "--base-port", "0", "--speedup", str(self.speedup),
+                 "--ready-after", str(self.ready_after_s),
+                 "--home", f"{o.lat_deg},{o.lon_deg},{o.alt_m}", "--positions", str(positions)],
+                new_session=True,
+            )
+        )  # fmt: skip
+        # Registered after the fleet, so it runs first on close: agents end before vehicles.
+        self._stack.callback(self.stop_agents)
+
+    def start_agents(self) -> None:
+        for k in range(1, self.n + 1):
+            self.start_agent(k)
+
+    def start_agent(self, k: int) -> None:
+        host, port = self.addresses[k]
+        args = [
+            sys.executable, "-m", "agent.cli", "--id", str(k), "--mavlink", f"udpout:{host}:{port}",
+            "--swarm", self.swarm, "--zenoh-listen", self.endpoint(k), "--log-level", "INFO",
+            *self.agent_args,
+        ]  # fmt: skip
+        if self.mission_path is not None:
+            args += ["--mission", str(self.mission_path)]
+        for j in range(self.n + 1):
+            if j != k:
+                args += ["--zenoh-connect", self.endpoint(j)]
+        log = (self.workdir / f"agent{k}.log").open("wb")
+        self._stack.callback(log.close)
+        self.agents[k] = subprocess.Popen(
+            args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+        )
+
+    def stop_agents(self) -> None:
+        """SIGTERM every agent still running (by pid) and wait; kill any that hangs."""
+        self.ended.update(self.agents)
+        for proc in self.agents.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in self.agents.values():
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=10)
+
+    def kill_agent(self, k: int) -> None:
+        self.ended.add(k)
+        self.agents[k].kill()
+        self.agents[k].wait(timeout=10)
+
+    def exited(self) -> list[int]:
+        """Agents that exited without being ended on purpose."""
+        return [
+            k for k, proc in self.agents.items() if proc.poll() is not None and k not in self.ended
+        ]
+
+    def log(self, k: int) -> str:
+        return (self.workdir / f"agent{k}.log").read_text(errors="replace")
