@@ -17,11 +17,13 @@ from collections import Counter, deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import zenoh
 
 from agent import wire
+
+T = TypeVar("T")
 
 log = logging.getLogger(__name__)
 
@@ -263,26 +265,26 @@ class Bus:
                 self.filter.rejected["queue_overflow"] += 1
             self._states.append((state, self.clock()))
 
-    def _handle_mission(self, key: str, payload: bytes) -> None:
+    def _decode_or_count(self, decode: Callable[[bytes], T], payload: bytes, kind: str) -> T | None:
+        """decode(payload), or None with the refusal counted and warned as "<kind>_<reason>"."""
         try:
-            mission = wire.decode_mission(payload)
+            return decode(payload)
         except wire.WireError as exc:
             with self._lock:
-                self.filter.rejected["mission_" + exc.reason] += 1
-            self.warner.warn("mission_" + exc.reason, str(exc))
+                self.filter.rejected[f"{kind}_{exc.reason}"] += 1
+            self.warner.warn(f"{kind}_{exc.reason}", str(exc))
+            return None
+
+    def _handle_mission(self, key: str, payload: bytes) -> None:
+        mission = self._decode_or_count(wire.decode_mission, payload, "mission")
+        if mission is None:
             return
         with self._lock:
             self._mission = mission
 
     def _handle_command(self, key: str, payload: bytes) -> None:
-        try:
-            command = wire.decode_command(payload)
-        except wire.WireError as exc:
-            with self._lock:
-                self.filter.rejected["command_" + exc.reason] += 1
-            self.warner.warn("command_" + exc.reason, str(exc))
-            return
-        if command.target_id not in (0, self.own_id):
+        command = self._decode_or_count(wire.decode_command, payload, "command")
+        if command is None or command.target_id not in (0, self.own_id):
             return
         with self._lock:
             self._commands.append(command)

@@ -541,16 +541,22 @@ class Vehicle:
         self.counters[kind] += 1
         return True
 
+    def _supported_setpoint(
+        self, msg: Message, frame_supported: bool
+    ) -> tuple[bool, bool, bool, bool] | None:
+        """The (position, velocity, yaw, yaw rate) a setpoint uses, or None (counted) when its
+        frame or type mask is one this vehicle does not fly."""
+        parsed = _parse_mask(msg.type_mask) if frame_supported else None
+        if parsed is None:
+            self.counters["setpoint_unsupported"] += 1
+        return parsed
+
     def _on_position_target_local(
         self, msg: Message, snap: Snapshot, now_s: float, out: Outbox
     ) -> None:
         frame = msg.coordinate_frame
-        if frame not in _LOCAL_FRAMES:
-            self.counters["setpoint_unsupported"] += 1
-            return
-        parsed = _parse_mask(msg.type_mask)
+        parsed = self._supported_setpoint(msg, frame in _LOCAL_FRAMES)
         if parsed is None:
-            self.counters["setpoint_unsupported"] += 1
             return
         use_pos, use_vel, use_yaw, use_rate = parsed
         if not self._valid_setpoint(msg, use_pos, use_vel, use_yaw, use_rate):
@@ -582,12 +588,10 @@ class Vehicle:
         self, msg: Message, snap: Snapshot, now_s: float, out: Outbox
     ) -> None:
         frame = msg.coordinate_frame
-        if frame not in _GLOBAL_AMSL_FRAMES and frame not in _GLOBAL_REL_FRAMES:
-            self.counters["setpoint_unsupported"] += 1
-            return
-        parsed = _parse_mask(msg.type_mask)
+        parsed = self._supported_setpoint(
+            msg, frame in _GLOBAL_AMSL_FRAMES or frame in _GLOBAL_REL_FRAMES
+        )
         if parsed is None:
-            self.counters["setpoint_unsupported"] += 1
             return
         use_pos, use_vel, use_yaw, use_rate = parsed
         position = None

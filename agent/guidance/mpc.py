@@ -163,9 +163,12 @@ class OsqpBackend:
         )
         self._n_var = n_var
         self._n_rows = n_row + n_var
+        self._stacked = stacked.copy()
 
     def solve(self, qp: QpData) -> QpResult:
-        stacked = np.vstack((qp.constraints, np.eye(self._n_var)))
+        # The bound rows (identity) never change: only the constraint block is refreshed.
+        self._stacked[: qp.constraints.shape[0]] = qp.constraints
+        stacked = self._stacked
         self._solver.update(
             q=qp.q,
             l=np.concatenate((qp.lower, qp.var_lower)),
