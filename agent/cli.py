@@ -55,6 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="scenario TOML (e.g. configs/scenarios/s1_n3.toml); without it the agent waits "
         "for the mission the GCS publishes on the bus",
     )
+    p.add_argument(
+        "--wait-go",
+        action="store_true",
+        help="after preflight, hold at altitude until the GCS sends go (always so for a "
+        "mission taken from the bus, so the whole swarm starts together)",
+    )
     p.add_argument("--swarm", default="default", help="swarm name (Zenoh key prefix chunk)")
     p.add_argument(
         "--zenoh-mode",
@@ -98,13 +104,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="wall seconds allowed for guided mode, arming and takeoff",
     )  # fmt: skip
     p.add_argument(
-        "--setpoint-base",
-        choices=("measured", "integrated"),
-        default="measured",
-        help="apply the guidance inputs to the measured velocity (default) or integrate them "
-        "on the previous setpoint (a vehicle that lags its setpoints still gets the "
-        "acceleration asked for)",
-    )
+        "--velocity-lag", type=float, default=0.5, metavar="S",
+        help="time constant of the vehicle's velocity loop, which the MPC predicts with "
+        "(default 0.5 s: the built-in SITL's; a tuned ArduPilot or PX4 copter is 0.3-0.6 s; "
+        "0: an ideal vehicle, as the in-process simulator flies)",
+    )  # fmt: skip
     p.add_argument("--log-level", default="INFO", help="logging level")
     return p
 
@@ -112,6 +116,12 @@ def build_parser() -> argparse.ArgumentParser:
 def _positive(value: float, flag: str) -> float:
     if not (math.isfinite(value) and value > 0.0):
         raise CliError(f"{flag} must be a positive number, got {value}")
+    return value
+
+
+def _velocity_lag(value: float) -> float:
+    if not (math.isfinite(value) and 0.0 <= value <= 5.0):
+        raise CliError(f"--velocity-lag must lie within [0, 5] s, got {value}")
     return value
 
 
@@ -163,7 +173,8 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         peer_drop_s=drop,
         stream_rate_hz=args.stream_rate,
         preflight_timeout_s=_positive(args.preflight_timeout, "--preflight-timeout"),
-        integrate_setpoints=args.setpoint_base == "integrated",
+        velocity_lag_s=_velocity_lag(args.velocity_lag),
+        wait_go=args.wait_go or mission is None,
     )
 
 

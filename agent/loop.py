@@ -27,7 +27,7 @@ from agent import frames, wire
 from agent.bus import Bus, BusSettings
 from agent.guidance.mpc import TrackingMpc
 from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass
-from agent.guidance.tick import Mission, TickResult, agent_tick
+from agent.guidance.tick import FloatArray, Mission, TickResult, agent_tick
 from agent.mavlink_link import (
     FlightMode,
     LinkError,
@@ -115,65 +115,61 @@ class Decision:
     neighbour_ids: tuple[int, ...] = ()
 
 
-def setpoint_from_inputs(
-    speed: float, heading: float, u_speed: float, u_heading: float, dt: float, speed_max: float
-) -> tuple[float, float, float]:
-    """(v_east, v_north, psi_rate) the flight controller should fly over the next period:
-    speed V + u_V dt along heading psi + u_psi dt, turning at u_psi."""
-    v = min(max(speed + u_speed * dt, 0.0), speed_max)
-    psi = heading + u_heading * dt
-    return v * math.cos(psi), v * math.sin(psi), u_heading
-
-
 class SetpointShaper:
-    """Turns the guidance inputs into the velocity setpoint of the next period.
+    """Turns the MPC's first move into the velocity setpoint of the next period.
 
-    With `integrate` the inputs are integrated on the previous setpoint rather than on the
-    measured velocity: a vehicle tracks a velocity setpoint with a lag, and re-basing on the
-    lagging measurement every tick delivers only a fraction of the acceleration the MPC asked
-    for. The setpoint is re-based on the measurement when the two drift apart by more than
-    `rebase_error_mps` (start, saturation, a vehicle that cannot follow).
+    The MPC plans in the mission frame with accelerations as moves (eq. 13), so the setpoint is
+    the velocity its plan reaches one period on, w1 = w0 + a dt, in the mission frame. With an
+    ideal vehicle (`lag_s` 0) w0 is the measured velocity. With a velocity lag the move is the
+    acceleration of the setpoint itself, which the vehicle follows: w0 is the previous setpoint,
+    re-based on the measurement when the two drift apart by more than the lag can explain
+    (start, a vehicle that did not follow). A Cartesian setpoint, unlike one built from u_V and
+    u_psi (eq. 22), keeps its direction at low speed: a vehicle stopped in front of an obstacle
+    can still be sent back or sideways.
     """
 
     def __init__(
-        self, dt: float, speed_max: float, integrate: bool, rebase_error_mps: float = 1.5
+        self, dt: float, speed_max: float, lag_s: float = 0.0, accel_max: float = 10.0
     ) -> None:
-        self.dt, self.speed_max, self.integrate = dt, speed_max, integrate
-        self.rebase_error_mps = rebase_error_mps
-        self._last: tuple[float, float] | None = None  # (V, psi) of the last setpoint
+        self.dt, self.speed_max, self.lag_s = dt, speed_max, lag_s
+        self.rebase_error_mps = 1.5 + accel_max * lag_s
+        self._last: FloatArray | None = None
         self.rebases = 0
 
     def reset(self) -> None:
         self._last = None
 
-    def __call__(
-        self, own: OwnState, u_speed: float, u_heading: float
-    ) -> tuple[float, float, float]:
-        speed, heading = own.speed, own.heading
-        if self.integrate and self._last is not None:
-            v, psi = self._last
-            error = math.hypot(v * math.cos(psi) - own.vx, v * math.sin(psi) - own.vy)
-            if error <= self.rebase_error_mps:
-                speed, heading = v, psi
-            else:
-                self.rebases += 1
-        ve, vn, rate = setpoint_from_inputs(
-            speed, heading, u_speed, u_heading, self.dt, self.speed_max
-        )
-        self._last = (math.hypot(ve, vn), math.atan2(vn, ve) if (ve or vn) else heading)
-        return ve, vn, rate
+    def base(self, own: OwnState) -> FloatArray:
+        """w0: the velocity setpoint the vehicle is following (mission frame, m/s)."""
+        measured = np.array([own.vx, own.vy])
+        if self.lag_s <= 0.0 or self._last is None:
+            return measured
+        if float(np.linalg.norm(self._last - measured)) > self.rebase_error_mps:
+            self.rebases += 1
+            return measured
+        return self._last.copy()
+
+    def __call__(self, base: FloatArray, accel: FloatArray) -> tuple[float, float]:
+        """(v_east, v_north) = base + accel dt, no faster than speed_max."""
+        setpoint = base + accel * self.dt
+        speed = float(np.linalg.norm(setpoint))
+        if speed > self.speed_max:
+            setpoint *= self.speed_max / speed
+        self._last = setpoint
+        return float(setpoint[0]), float(setpoint[1])
 
 
 class Guidance:
     """The guidance of one agent over its mission; stateful only through its warm-started MPC
     and its setpoint shaper."""
 
-    def __init__(self, agent_id: int, spec: MissionSpec, integrate_setpoints: bool = False) -> None:
+    def __init__(self, agent_id: int, spec: MissionSpec) -> None:
         self.agent_id = agent_id
         self.spec = spec
-        self.mpc = TrackingMpc(spec.params)
+        p = spec.params
+        self.mpc = TrackingMpc(p)
         self.shaper = SetpointShaper(
-            spec.params.sample_period_s, spec.params.speed_max_mps, integrate_setpoints
+            p.sample_period_s, p.speed_max_mps, p.velocity_lag_s, p.accel_tangential_max_mps2
         )
         self.tick_errors = 0
 
@@ -186,8 +182,12 @@ class Guidance:
             np.linalg.norm(fresh.mean(axis=0) - self.spec.mission.target)
             <= self.spec.arrival_radius_m
         )
+        base = self.shaper.base(own)
         try:
-            result = agent_tick(0, positions, speeds, headings, self.spec.mission, self.mpc)
+            result = agent_tick(
+                0, positions, speeds, headings, self.spec.mission, self.mpc,
+                setpoint_velocity=base,
+            )  # fmt: skip
         except Exception:
             # The MPC has its own fallback for an infeasible QP; this is for anything else.
             # A multicopter is safest stopped: its own controller then holds it.
@@ -195,7 +195,8 @@ class Guidance:
             log.exception("agent %d: guidance tick failed; commanding a stop", self.agent_id)
             self.shaper.reset()
             return Decision(0.0, 0.0, 0.0, arrived, None)
-        ve, vn, rate = self.shaper(own, result.u_speed, result.u_heading)
+        ve, vn = self.shaper(base, result.solution.accel)
+        rate = result.u_heading  # the body turns with the path (eq. 22's u_psi)
         if not all(math.isfinite(v) for v in (ve, vn, rate)):
             self.tick_errors += 1
             self.shaper.reset()
@@ -232,10 +233,13 @@ class AgentConfig:
     heartbeat_timeout_s: float = 30.0
     preflight_timeout_s: float = 180.0
     """Wall seconds for the whole preflight (an ArduPilot EKF can take a minute)."""
-    integrate_setpoints: bool = False
-    """See `SetpointShaper`; False (default) bases every setpoint on the measured velocity."""
+    velocity_lag_s: float | None = None
+    """Time constant of this vehicle's velocity loop, for the MPC's model (replaces the
+    mission's `velocity_lag_s`); None: the mission's value."""
     mission_timeout_s: float = math.inf
     """Wall seconds to wait for a mission on the bus."""
+    wait_go: bool = False
+    """After preflight, hold at altitude (status ready) until the GCS's go command."""
 
     @property
     def vehicle_id(self) -> int:
@@ -401,6 +405,26 @@ class Agent:
             "agent %d: ready at %.1f m", cfg.agent_id, link.fix.relative_alt_m if link.fix else 0
         )
 
+    def wait_for_go(self) -> bool:
+        """Hold at altitude until go (True) or abort (False, after the abort action). The
+        vehicle holds by itself in guided mode while no setpoint comes."""
+        log.info("agent %d: ready; waiting for go", self.config.agent_id)
+        while True:
+            for command in self.bus.take_commands():
+                if command.action == "go":
+                    return True
+                if command.action == "abort":
+                    self._abort()
+                    return False
+            self.link.poll(0.05)
+            self._idle()
+
+    def hold_until_stopped(self) -> None:
+        """Keep the swarm and the GCS informed until the process is told to stop."""
+        while True:
+            self.link.poll(0.1)
+            self._idle()
+
     def _abort(self) -> None:
         action = self.config.abort_action
         log.warning("agent %d: abort from the GCS: %s", self.config.agent_id, action)
@@ -419,7 +443,11 @@ class Agent:
         """Tick on vehicle time until stopped (arrival and abort keep the agent publishing)."""
         assert self.spec is not None
         cfg, link = self.config, self.link
-        self.guidance = Guidance(cfg.agent_id, self.spec, cfg.integrate_setpoints)
+        spec = self.spec
+        if cfg.velocity_lag_s is not None:
+            params = dataclasses.replace(spec.params, velocity_lag_s=cfg.velocity_lag_s)
+            spec = dataclasses.replace(spec, params=params)
+        self.guidance = Guidance(cfg.agent_id, spec)
         period_ms = round(self.spec.params.sample_period_s * 1000)
         next_tick_ms: int | None = None
         self.status = "guiding"
@@ -536,6 +564,9 @@ class Agent:
             if self.spec is None:
                 self.spec = self.wait_for_mission()
             self.preflight()
+            if self.config.wait_go and not self.wait_for_go():
+                self.hold_until_stopped()
+                return 0
             self.guide()
             return 0
         except ShutdownError:

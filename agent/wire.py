@@ -10,7 +10,7 @@ Key expressions (all under `meshswarm/<swarm>/`):
   uav/<id>/state   StateMessage, every tick of agent <id>
   uav/<id>/diag    DiagMessage, every tick of agent <id>
   mission          MissionMessage, republished by the GCS until the swarm flies
-  command          CommandMessage from the GCS (abort)
+  command          CommandMessage from the GCS (go after ready, abort)
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ AgentStatus = Literal[
     "failsafe_telemetry", "stopped",
 ]  # fmt: skip
 AbortAction = Literal["hold", "rtl", "land"]
-CommandAction = Literal["abort"]
+CommandAction = Literal["go", "abort"]
 
 _SWARM_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _STATE_KEY = re.compile(r"^meshswarm/([A-Za-z0-9_-]{1,64})/uav/(\d{1,3})/state$")

@@ -207,7 +207,11 @@ def step(state: FleetState, cmd: FleetCommands, model: FleetModel, dt: float) ->
     snap_now = moving & (hz[:, SPEED] < snap) & (v_sp > snap)
     hz[:, HEADING] = np.where(snap_now, course_sp, hz[:, HEADING])
     ff = np.where(moving & np.isfinite(cmd.course_rate_ff), cmd.course_rate_ff, 0.0)
-    u_speed = (v_sp - hz[:, SPEED]) / tau_v
+    # The speed loop tracks the setpoint's part along the course: a setpoint off to the side or
+    # behind brakes the vehicle while it turns, as a multicopter's velocity loop does, rather
+    # than speeding it up along a course it is leaving.
+    along = v_sp * np.cos(course_sp - hz[:, HEADING])
+    u_speed = (np.maximum(along, 0.0) - hz[:, SPEED]) / tau_v
     u_course = ff + wrap_angle(course_sp - hz[:, HEADING]) / tau_psi
     for lim, idx in model.limit_groups:
         hz[idx] = step_fleet(hz[idx], u_speed[idx], u_course[idx], lim, dt, substep=dt)

@@ -11,7 +11,7 @@ import pytest
 
 from agent import frames, wire
 from agent.cli import CliError, build_parser, config_from_args, main
-from agent.loop import Guidance, MissionSpec, SetpointShaper, setpoint_from_inputs
+from agent.loop import Guidance, MissionSpec, SetpointShaper
 from agent.mavlink_link import (
     VELOCITY_YAW_RATE_MASK,
     Autopilot,
@@ -79,15 +79,19 @@ def test_velocity_setpoint_is_ned_with_clockwise_yaw_rate() -> None:
     assert not mask & dialect.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 
 
-def test_setpoint_from_guidance_inputs() -> None:
-    ve, vn, rate = setpoint_from_inputs(5.0, 0.0, 2.0, 0.5, 0.2, 10.0)
-    assert math.hypot(ve, vn) == pytest.approx(5.4)
-    assert math.atan2(vn, ve) == pytest.approx(0.1)
-    assert rate == 0.5
-    ve, vn, _ = setpoint_from_inputs(1.0, 1.0, -50.0, 0.0, 0.2, 10.0)
-    assert (ve, vn) == (0.0, 0.0)  # never a negative speed
-    ve, vn, _ = setpoint_from_inputs(9.5, 0.0, 10.0, 0.0, 0.2, 10.0)
-    assert ve == pytest.approx(10.0)
+def test_ideal_setpoint_is_the_planned_velocity_one_period_on() -> None:
+    shaper = SetpointShaper(dt=0.2, speed_max=10.0)
+    base = shaper.base(moving(5.0, 0.0))
+    assert shaper(base, np.array([2.0, 1.0])) == pytest.approx((5.4, 0.2))
+    # No lag: always from the measurement, however far the last setpoint was.
+    assert shaper(shaper.base(moving(5.0, 0.0)), np.zeros(2)) == pytest.approx((5.0, 0.0))
+    # Capped at the top speed, direction kept.
+    ve, vn = shaper(shaper.base(moving(9.5, 0.0)), np.array([10.0, 0.0]))
+    assert (ve, vn) == pytest.approx((10.0, 0.0))
+    # Stopped, the MPC braking "backwards" becomes a setpoint backwards, not a stop
+    # (with u_V, u_psi a stopped vehicle facing an obstacle could never leave).
+    ve, vn = shaper(shaper.base(moving(0.0, 0.0)), np.array([-10.0, 2.0]))
+    assert (ve, vn) == pytest.approx((-2.0, 0.4))
 
 
 def test_mode_numbers() -> None:
@@ -175,16 +179,19 @@ def test_cli_refuses_bad_flags(capsys: pytest.CaptureFixture[str], tmp_path: Pat
 
 
 def test_cli_builds_config() -> None:
+    args_base = ["--id", "3", "--mavlink", "udpout:127.0.0.1:5780", "--mission", str(SCENARIO)]
     args = build_parser().parse_args(
-        ["--id", "3", "--mavlink", "udpout:127.0.0.1:5780", "--mission", str(SCENARIO),
-         "--zenoh-listen", "tcp/127.0.0.1:7001", "--zenoh-connect", "tcp/127.0.0.1:7002",
-         "--abort-action", "rtl"]
+        [*args_base, "--zenoh-listen", "tcp/127.0.0.1:7001", "--zenoh-connect",
+         "tcp/127.0.0.1:7002", "--abort-action", "rtl"]
     )  # fmt: skip
     config = config_from_args(args)
     assert config.agent_id == 3 and config.vehicle_id == 3
     assert config.mission is not None and config.mission.name == "s1_n3"
     assert config.bus.connect == ("tcp/127.0.0.1:7002",)
     assert config.abort_action == "rtl"
+    assert not config.wait_go  # a mission file starts at once
+    assert config_from_args(build_parser().parse_args([*args_base, "--wait-go"])).wait_go
+    assert config_from_args(build_parser().parse_args(args_base[:4])).wait_go  # bus mission
 
 
 def moving(v_east: float, v_north: float) -> OwnState:
@@ -192,14 +199,16 @@ def moving(v_east: float, v_north: float) -> OwnState:
     return own_state(fix, None, ORIGIN)
 
 
-def test_shaper_integrates_on_its_own_setpoints_and_rebases_on_drift() -> None:
-    shaper = SetpointShaper(dt=0.2, speed_max=10.0, integrate=True)
-    # A lagging vehicle (still at 5 m/s) keeps receiving the acceleration asked for.
-    speeds = [math.hypot(*shaper(moving(5.0, 0.0), 2.0, 0.0)[:2]) for _ in range(3)]
+def test_shaper_with_lag_integrates_on_its_own_setpoints_and_rebases_on_drift() -> None:
+    shaper = SetpointShaper(dt=0.2, speed_max=10.0, lag_s=0.5, accel_max=10.0)
+    assert shaper.rebase_error_mps == pytest.approx(6.5)
+    # The vehicle (still at 5 m/s) lags; the setpoint keeps the acceleration the plan asked for.
+    speeds = []
+    for _ in range(3):
+        speeds.append(shaper(shaper.base(moving(5.0, 0.0)), np.array([2.0, 0.0]))[0])
     assert speeds == pytest.approx([5.4, 5.8, 6.2])
-    # More than rebase_error_mps apart: start again from the measurement.
-    ve, vn, _ = shaper(moving(0.0, 3.0), 0.0, 0.0)
-    assert (ve, vn) == pytest.approx((0.0, 3.0), abs=1e-9) and shaper.rebases == 1
-    measured = SetpointShaper(dt=0.2, speed_max=10.0, integrate=False)
-    again = [math.hypot(*measured(moving(5.0, 0.0), 2.0, 0.0)[:2]) for _ in range(3)]
-    assert again == pytest.approx([5.4, 5.4, 5.4])
+    # Farther apart than the lag explains: start again from the measurement.
+    base = shaper.base(moving(0.0, -3.0))
+    assert base == pytest.approx([0.0, -3.0]) and shaper.rebases == 1
+    shaper.reset()
+    assert shaper.base(moving(1.0, 1.0)) == pytest.approx([1.0, 1.0])

@@ -146,12 +146,23 @@ def test_lone_agent_mission_from_bus_failsafe_and_sigterm_hold(
         mission = wire.encode_mission(MissionSpec.from_scenario(scenario).to_wire())
         run.observer.put_raw(wire.mission_key(run.swarm), b"not a mission")
 
-        def published_and_flying() -> bool:
+        def published_and_ready() -> bool:
             if run.watch.status.get(1) in (None, "waiting_mission"):
                 run.observer.put_raw(wire.mission_key(run.swarm), mission)  # as a GCS repeats it
+            return run.all_status("ready")
+
+        run.until(published_and_ready, PREFLIGHT_DEADLINE_S, "mission and preflight")
+        # A mission from the bus waits for the go: still ready, hovering, a while later.
+        hover_from = run.watch.states[1].time_boot_ms
+        run.until(lambda: run.watch.states[1].time_boot_ms > hover_from + 3_000, 10.0, "hover")
+        assert run.all_status("ready") and run.watch.states[1].speed < 0.5
+        go = wire.encode_command(wire.CommandMessage("go"))
+
+        def gone() -> bool:
+            run.observer.put_raw(wire.command_key(run.swarm), go)
             return run.all_status("guiding")
 
-        run.until(published_and_flying, PREFLIGHT_DEADLINE_S, "mission and preflight")
+        run.until(gone, 10.0, "go")
         assert "mission refused" not in run.log(1)
         t0 = run.watch.states[1].time_boot_ms
         run.until(lambda: run.watch.states[1].time_boot_ms > t0 + 10_000, 10.0, "flight")

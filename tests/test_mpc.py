@@ -136,6 +136,33 @@ def test_prediction_model_matches_stepping_eq13(n_p: int, n_c: int) -> None:
         np.testing.assert_allclose(velocity, xi[2:], atol=1e-12)
 
 
+def test_prediction_model_with_velocity_lag_matches_a_fine_simulation() -> None:
+    """Moves are setpoint accelerations; the vehicle follows the setpoint as v' = (w - v)/tau."""
+    n_p, n_c, dt, tau = 10, 5, 0.2, 0.5
+    model = PredictionModel.build(n_p, n_c, dt, tau)
+    rng = np.random.default_rng(7)
+    p0, v0, w0 = rng.normal(size=2) * 10, rng.normal(size=2) * 3, rng.normal(size=2) * 3
+    moves = rng.normal(size=(n_c, 2))
+    free_pos, free_vel = model.free_response(p0, v0, w0)
+    pos, vel, setpoint = p0.copy(), v0.copy(), w0.copy()
+    fine = 2000
+    h = dt / fine
+    for p in range(n_p):
+        for _ in range(fine):  # midpoint steps: exact enough to check the discretisation
+            a = moves[min(p, n_c - 1)]
+            w_mid = setpoint + 0.5 * h * a
+            v_mid = vel + 0.5 * h * (setpoint - vel) / tau
+            pos = pos + h * v_mid
+            vel = vel + h * (w_mid - v_mid) / tau
+            setpoint = setpoint + h * a
+        predicted = free_pos[p] + model.position_gain[p] @ moves
+        np.testing.assert_allclose(predicted, pos, atol=1e-5)
+        np.testing.assert_allclose(free_vel[p] + model.velocity_gain[p] @ moves, vel, atol=1e-5)
+    # Without a lag the setpoint is the velocity: the measured one is all that counts.
+    ideal = PredictionModel.build(n_p, n_c, dt)
+    np.testing.assert_allclose(ideal.free_response(p0, v0, w0)[1], ideal.free_response(p0, v0)[1])
+
+
 # ---------------------------------------------------------------- hard constraints
 
 

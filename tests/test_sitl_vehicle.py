@@ -287,8 +287,11 @@ def test_land_disarms_and_rtl_returns_home(sim: Sim) -> None:
     sim.setpoint(MASK_POS, x=20.0, y=20.0, z=-10.0)
     sim.run(10.0)
     assert sim.ack(dialect.MAV_CMD_NAV_RETURN_TO_LAUNCH) == dialect.MAV_RESULT_ACCEPTED
-    sim.run(10.0)
-    assert sim.snap().alt == pytest.approx(15.0, abs=0.2)  # RTL_ALT = 15 m
+    highest = 0.0
+    for _ in range(20):  # climbs to RTL_ALT = 15 m first, then returns at that altitude
+        sim.run(0.5)
+        highest = max(highest, sim.snap().alt)
+    assert highest == pytest.approx(15.0, abs=0.2)
     sim.run(30.0)
     s = sim.snap()
     assert math.hypot(s.east, s.north) < 0.6 and s.alt == 0.0

@@ -30,6 +30,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sparse
 from numpy.typing import NDArray
+from scipy.linalg import expm
 
 from agent.guidance.geometry import wrap_angle
 from agent.guidance.params import GuidanceParams
@@ -78,29 +79,61 @@ class MpcSolution:
 
 @dataclass(frozen=True)
 class PredictionModel:
-    """Condensed eq. 13 over the horizon: v_p = v0 + Sv[p-1] U, P_p = P0 + p dt v0 + Sp[p-1] U
-    for each axis, p = 1..n_p, U the n_c moves of that axis."""
+    """Condensed prediction over the horizon, per axis, p = 1..n_p, U the n_c moves of that axis:
+
+        v_p = Fv[p-1] . (v0, w0) + Sv[p-1] U,    P_p = P0 + Fp[p-1] . (v0, w0) + Sp[p-1] U
+
+    with v0 the measured velocity and w0 the velocity setpoint in force. Without a lag this is
+    eq. 13 (the move is the acceleration flown, w0 = v0, explicit Euler as in the paper). With a
+    lag tau the move is the acceleration of the setpoint w, which the vehicle's velocity loop
+    follows as v' = (w - v) / tau; that system is discretised exactly (zero-order hold)."""
 
     velocity_gain: FloatArray  # Sv, (n_p, n_c)
     position_gain: FloatArray  # Sp, (n_p, n_c)
+    free_velocity_gain: FloatArray  # Fv, (n_p, 2): on (v0, w0)
+    free_position_gain: FloatArray  # Fp, (n_p, 2)
     dt: float
 
     @classmethod
-    def build(cls, n_p: int, n_c: int, dt: float) -> PredictionModel:
+    def build(cls, n_p: int, n_c: int, dt: float, lag_s: float = 0.0) -> PredictionModel:
         move_at_step = np.zeros((n_p, n_c))
         move_at_step[np.arange(n_p), np.minimum(np.arange(n_p), n_c - 1)] = 1.0
-        velocity_gain = dt * np.cumsum(move_at_step, axis=0)
-        shifted = np.vstack((np.zeros((1, n_c)), velocity_gain[:-1]))
-        position_gain = dt * np.cumsum(shifted, axis=0)
-        return cls(velocity_gain, position_gain, dt)
+        if lag_s <= 0.0:
+            velocity_gain = dt * np.cumsum(move_at_step, axis=0)
+            shifted = np.vstack((np.zeros((1, n_c)), velocity_gain[:-1]))
+            position_gain = dt * np.cumsum(shifted, axis=0)
+            steps = np.arange(1, n_p + 1, dtype=np.float64)
+            free_v = np.column_stack((np.ones(n_p), np.zeros(n_p)))
+            free_p = np.column_stack((steps * dt, np.zeros(n_p)))
+            return cls(velocity_gain, position_gain, free_v, free_p, dt)
+        # Per-axis state (P, v, w), input a = w': exact discretisation over one step.
+        continuous = np.zeros((4, 4))
+        continuous[0, 1] = 1.0
+        continuous[1, 1], continuous[1, 2] = -1.0 / lag_s, 1.0 / lag_s
+        continuous[2, 3] = 1.0
+        discrete = expm(continuous * dt)
+        a_d, b_d = discrete[:3, :3], discrete[:3, 3]
+        # Responses to each move and to unit v0, w0 (the system is linear: superpose).
+        columns = np.zeros((3, n_c + 2))
+        columns[1, n_c], columns[2, n_c + 1] = 1.0, 1.0
+        velocity_rows, position_rows = [], []
+        for step in range(n_p):
+            columns = a_d @ columns
+            columns[:, :n_c] += np.outer(b_d, move_at_step[step])
+            position_rows.append(columns[0].copy())
+            velocity_rows.append(columns[1].copy())
+        pos, vel = np.array(position_rows), np.array(velocity_rows)
+        return cls(vel[:, :n_c], pos[:, :n_c], vel[:, n_c:], pos[:, n_c:], dt)
 
     def free_response(
-        self, position: FloatArray, velocity: FloatArray
+        self, position: FloatArray, velocity: FloatArray, setpoint: FloatArray | None = None
     ) -> tuple[FloatArray, FloatArray]:
-        """Positions and velocities (n_p, 2) at steps 1..n_p with zero input."""
-        steps = np.arange(1, self.velocity_gain.shape[0] + 1, dtype=np.float64)
-        positions = position[None, :] + steps[:, None] * self.dt * velocity[None, :]
-        return positions, np.broadcast_to(velocity, positions.shape).copy()
+        """Positions and velocities (n_p, 2) at steps 1..n_p with zero input; `setpoint` is
+        the velocity setpoint in force (None: the measured velocity)."""
+        w0 = velocity if setpoint is None else setpoint
+        start = np.vstack((velocity, w0))  # (2, 2): rows v0, w0
+        positions = position[None, :] + self.free_position_gain @ start
+        return positions, self.free_velocity_gain @ start
 
 
 def polygon_normals(sides: int) -> FloatArray:
@@ -256,7 +289,7 @@ class TrackingMpc:
     def __init__(self, params: GuidanceParams) -> None:
         self.params = params
         n_p, n_c, k = params.horizon_steps, params.control_steps, params.max_threats
-        self.model = PredictionModel.build(n_p, n_c, params.sample_period_s)
+        self.model = PredictionModel.build(n_p, n_c, params.sample_period_s, params.velocity_lag_s)
         self._n_c, self._n_p, self._k = n_c, n_p, k
         self._exact_min_speed = params.solver == "daqp-miqp"
         self._speed_facets = polygon_normals(params.speed_polygon_sides)
@@ -412,20 +445,25 @@ class TrackingMpc:
         reference: FloatArray,
         desired_heading: float,
         threats: list[Threat],
+        setpoint_velocity: FloatArray | None = None,
     ) -> MpcSolution:
         """One MPC step.
 
         position: (2,), speed and heading: the measured state; reference: (n_p + 1, 4) from
-        eq. 14; threats: nearest first (only the first max_threats are used).
+        eq. 14; threats: nearest first (only the first max_threats are used);
+        setpoint_velocity: (2,) the velocity setpoint the vehicle is following, for a model
+        with a velocity lag (None: the measured velocity).
         """
         p = self.params
         n_c, n_p, k_max = self._n_c, self._n_p, self._k
+        if setpoint_velocity is not None and not np.all(np.isfinite(setpoint_velocity)):
+            setpoint_velocity = None
         if not _finite_inputs(position, speed, heading, reference, desired_heading, threats):
             # Never hand a solver NaN: it would poison its warm start for later ticks.
             return self._fallback_solution(heading)
         n_f = self._speed_facets.shape[0]
         velocity = speed * np.array([math.cos(heading), math.sin(heading)])
-        free_pos, free_vel = self.model.free_response(position, velocity)
+        free_pos, free_vel = self.model.free_response(position, velocity, setpoint_velocity)
         sv, sp = self.model.velocity_gain, self.model.position_gain
 
         # Cost (eq. 15): linear term of the condensed tracking error, then slack prices.

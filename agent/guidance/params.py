@@ -81,6 +81,10 @@ class GuidanceParams:
     """Margin added to both radii when a threat circle is inflated for the constraints."""
     max_threats: int = 3
     """Threats constrained at once, nearest first; the paper's choice is 1."""
+    velocity_lag_s: float = 0.0
+    """Time constant of the vehicle's velocity loop (first order) that the MPC predicts with:
+    the moves become accelerations of the velocity setpoint, which the vehicle follows with
+    this lag. 0 is the paper's ideal flight control (eq. 13: the acceleration is flown)."""
     collision_slack_weight: float = 2.0e4
     """Linear penalty per metre of violated collision line r1 (exact-penalty slack)."""
     lookahead_slack_weight: float = 2.0e2
@@ -125,6 +129,7 @@ class GuidanceParams:
             "speed_slack_weight",
             "slack_quadratic_weight",
             "ahead_blend_deg",
+            "velocity_lag_s",
         )
         for name in non_negative:
             _require(getattr(self, name) >= 0.0, name, "must not be negative")

@@ -58,13 +58,15 @@ def agent_tick(
     mission: Mission,
     mpc: TrackingMpc,
     topology: Topology | None = None,
+    setpoint_velocity: FloatArray | None = None,
 ) -> TickResult:
     """Guidance of the vehicle at row `own_row` of what it knows.
 
     positions (N, 2), speeds (N,), headings (N,): every known aircraft including itself (its
     own measured state at own_row), as the ADS-B surrogate shares them. `topology` may be
     passed when it was built from exactly these positions (the simulator shares one while all
-    knowledge is identical); otherwise it is computed.
+    knowledge is identical); otherwise it is computed. `setpoint_velocity`: the velocity
+    setpoint the own vehicle is following, for an MPC that models its velocity lag.
     """
     params = mpc.params
     if topology is None:
@@ -81,6 +83,8 @@ def agent_tick(
     threats = threat_set(
         own_position, positions[others], velocities[others], mission.obstacles, params
     )
-    solution = mpc.solve(own_position, speed, heading, reference, demand.heading, threats)
+    solution = mpc.solve(
+        own_position, speed, heading, reference, demand.heading, threats, setpoint_velocity
+    )
     u_speed, u_heading = output_postprocessing(speed, heading, solution.accel)
     return TickResult(u_speed, u_heading, demand, solution, neighbours, threats)
