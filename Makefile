@@ -26,11 +26,13 @@ pytest: $(STAMP)
 
 test: lint typecheck pytest
 
+# Flies s1_n5 live: sitl-fleet + five swarm-agent processes at 3x (what this 2-core machine
+# keeps up with), recorded, summarised and drawn.
 demo: $(STAMP)
-	$(VENV)/bin/swarm-gcs sim configs/scenarios/s1_n5.toml --seed 0 --out $(DEMO_DIR)
+	$(VENV)/bin/swarm-gcs run configs/scenarios/s1_n5.toml --seed 0 --speedup 3 --out $(DEMO_DIR)
 	$(VENV)/bin/swarm-gcs figures $(DEMO_DIR)
-	@echo "demo: summary $(DEMO_DIR)/summary.json, recording $(DEMO_DIR)/s1_n5_seed0.rrd, figures $(DEMO_DIR)/figures/"
-	@echo "replay: $(VENV)/bin/rerun $(DEMO_DIR)/s1_n5_seed0.rrd"
+	@echo "demo: summary $(DEMO_DIR)/summary.json, recording $(DEMO_DIR)/run.rrd, figures $(DEMO_DIR)/figures/"
+	@echo "replay: $(VENV)/bin/rerun $(DEMO_DIR)/run.rrd"
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_mpc.py

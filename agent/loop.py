@@ -27,7 +27,8 @@ from agent import frames, wire
 from agent.bus import Bus, BusSettings
 from agent.guidance.mpc import TrackingMpc
 from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass
-from agent.guidance.tick import FloatArray, Mission, TickResult, agent_tick
+from agent.guidance.setpoint import SetpointShaper
+from agent.guidance.tick import Mission, TickResult, agent_tick
 from agent.mavlink_link import (
     FlightMode,
     LinkError,
@@ -115,50 +116,6 @@ class Decision:
     neighbour_ids: tuple[int, ...] = ()
 
 
-class SetpointShaper:
-    """Turns the MPC's first move into the velocity setpoint of the next period.
-
-    The MPC plans in the mission frame with accelerations as moves (eq. 13), so the setpoint is
-    the velocity its plan reaches one period on, w1 = w0 + a dt, in the mission frame. With an
-    ideal vehicle (`lag_s` 0) w0 is the measured velocity. With a velocity lag the move is the
-    acceleration of the setpoint itself, which the vehicle follows: w0 is the previous setpoint,
-    re-based on the measurement when the two drift apart by more than the lag can explain
-    (start, a vehicle that did not follow). A Cartesian setpoint, unlike one built from u_V and
-    u_psi (eq. 22), keeps its direction at low speed: a vehicle stopped in front of an obstacle
-    can still be sent back or sideways.
-    """
-
-    def __init__(
-        self, dt: float, speed_max: float, lag_s: float = 0.0, accel_max: float = 10.0
-    ) -> None:
-        self.dt, self.speed_max, self.lag_s = dt, speed_max, lag_s
-        self.rebase_error_mps = 1.5 + accel_max * lag_s
-        self._last: FloatArray | None = None
-        self.rebases = 0
-
-    def reset(self) -> None:
-        self._last = None
-
-    def base(self, own: OwnState) -> FloatArray:
-        """w0: the velocity setpoint the vehicle is following (mission frame, m/s)."""
-        measured = np.array([own.vx, own.vy])
-        if self.lag_s <= 0.0 or self._last is None:
-            return measured
-        if float(np.linalg.norm(self._last - measured)) > self.rebase_error_mps:
-            self.rebases += 1
-            return measured
-        return self._last.copy()
-
-    def __call__(self, base: FloatArray, accel: FloatArray) -> tuple[float, float]:
-        """(v_east, v_north) = base + accel dt, no faster than speed_max."""
-        setpoint = base + accel * self.dt
-        speed = float(np.linalg.norm(setpoint))
-        if speed > self.speed_max:
-            setpoint *= self.speed_max / speed
-        self._last = setpoint
-        return float(setpoint[0]), float(setpoint[1])
-
-
 class Guidance:
     """The guidance of one agent over its mission; stateful only through its warm-started MPC
     and its setpoint shaper."""
@@ -182,7 +139,7 @@ class Guidance:
             np.linalg.norm(fresh.mean(axis=0) - self.spec.mission.target)
             <= self.spec.arrival_radius_m
         )
-        base = self.shaper.base(own)
+        base = self.shaper.base(np.array([own.vx, own.vy]))
         try:
             result = agent_tick(
                 0, positions, speeds, headings, self.spec.mission, self.mpc,

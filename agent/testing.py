@@ -26,11 +26,12 @@ from agent.bus import Bus, BusSettings
 from gcs.launch import GCS_SLOT, SwarmLauncher, free_port
 from gcs.metrics import obstacle_clearances
 from gcs.scenario import Scenario
-from sitl.testing import FleetProcess, UdpClient
+from sitl.process import FleetProcess
+from sitl.testing import UdpClient
 
 __all__ = ["SwarmRun", "Watch", "flood", "free_port", "read_rss_mb"]
 
-OBSERVER_ID = 250
+OBSERVER_ID = 255  # outside the agents' ids 1..250, as the GCS's own session
 """Bus id of the watching session (no agent uses it)."""
 
 

@@ -3,13 +3,15 @@
     swarm-gcs sim SCENARIO.toml [--seed S] [--runs K] [--out DIR] [--jobs J] [--solver NAME]
     swarm-gcs figures DIR
     swarm-gcs packing [--sizes 5 10 20 30 50] [--seeds K] [--out DIR]
-    swarm-gcs run SCENARIO.toml [--seed S] [--out DIR] [--speedup K] [--json]
+    swarm-gcs run SCENARIO.toml [--seed S] [--out DIR] [--speedup K] [--viewer | --connect URL]
+                  [--attach CONN ...] [--json]
 
 Exit codes: 0 job finished (for `run`: mission complete, the swarm arrived); 2 bad input
-(unreadable or invalid scenario, bad flags); `run` only: 3 aborted by the user (Ctrl-C),
-4 collision (between vehicles or with an obstacle; wins over every other ending),
+(unreadable or invalid scenario, bad flags); `run` only: 3 aborted by the user (Ctrl-C or
+SIGTERM), 4 collision (between vehicles or with an obstacle; wins over every other ending),
 5 lost vehicle (MAVLink silent or an agent process died), 6 timeout (duration_s reached, or
-preflight not done in time).
+preflight or the go not done in time), 7 the swarm could not be started (sitl-fleet or the
+bus session failed, e.g. no free port).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from agent import wire
 from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass
 from gcs.scenario import Scenario, load_defaults, load_scenario
 
@@ -37,12 +40,14 @@ EXIT_ABORTED = 3
 EXIT_COLLISION = 4
 EXIT_LOST_VEHICLE = 5
 EXIT_TIMEOUT = 6
+EXIT_START_FAILED = 7
 LIVE_EXIT_CODES = {
     "arrived": EXIT_OK,
     "aborted": EXIT_ABORTED,
     "collision": EXIT_COLLISION,
     "lost_vehicle": EXIT_LOST_VEHICLE,
     "timeout": EXIT_TIMEOUT,
+    "failed": EXIT_START_FAILED,
 }
 
 
@@ -178,8 +183,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _fmt(value: float | None) -> str:
-    return "n/a" if value is None else f"{value:.2f}"
+def _fmt(value: float | None, unit: str = "") -> str:
+    return "n/a" if value is None else f"{value:.2f}{unit}"
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
@@ -220,27 +225,62 @@ def cmd_packing(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from gcs.live import run_live
+    from gcs.recorder import SinkFactory, check_viewer_url, viewer_sinks
 
     scenario = load_scenario(Path(args.scenario))
-    if not args.speedup > 0.0:
-        raise ConfigError("--speedup must be positive")
+    if not (math.isfinite(args.speedup) and args.speedup > 0.0):
+        raise ConfigError("--speedup must be a positive number")
+    n = scenario.swarm.n
+    if n > wire.MAX_AGENT_ID:
+        raise ConfigError(
+            f"{args.scenario}: n = {n}, but a live swarm has at most {wire.MAX_AGENT_ID} "
+            f"vehicles (agent ids 1..{wire.MAX_AGENT_ID} on the bus)"
+        )
+    attach: list[str] = [conn.strip() for conn in args.attach or []]
+    if args.attach is not None and len(attach) != n:
+        raise ConfigError(
+            f"--attach gives {len(attach)} connection(s), but {args.scenario} has n = {n}: "
+            "give one per vehicle (vehicle k = the k-th)"
+        )
+    if any(not conn for conn in attach):
+        raise ConfigError("--attach: an empty connection")
+    sinks: SinkFactory | None = None
+    if args.connect is not None:
+        try:
+            sinks = viewer_sinks(connect_url=check_viewer_url(args.connect))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+    elif args.viewer:
+        sinks = viewer_sinks(spawn=True)
     out_dir = Path(args.out)
+    summary_path = out_dir / "summary.json"
     # With --json stdout carries only the summary; the live status goes to stderr.
     status = sys.stderr if args.json else sys.stdout
-    summary = run_live(scenario, args.seed, out_dir, args.speedup, status_out=status)
-    result: dict[str, Any] = {"runs": [summary], "aggregate": aggregate([summary])}
-    summary_path = out_dir / "summary.json"
-    summary_path.write_text(json.dumps(result, indent=2) + "\n")
+
+    def write(summary: dict[str, Any]) -> None:
+        result = {"runs": [summary], "aggregate": aggregate([summary])}
+        summary_path.write_text(json.dumps(result, indent=2) + "\n")
+        if args.json:
+            print(json.dumps(result, indent=2))
+
+    summary = run_live(
+        scenario, args.seed, out_dir, args.speedup,
+        status_out=status, attach=attach, extra_sinks=sinks, finish=write,
+    )  # fmt: skip
+    code = LIVE_EXIT_CODES[summary["outcome"]]
+    recording = out_dir / "run.rrd"
     print(
-        f"{scenario.name}: mission ended: {summary['outcome']} ({summary['reason']}); "
-        f"collisions uav={summary['collisions_uav']} obstacle={summary['collisions_obstacle']}, "
-        f"min separation={_fmt(summary['min_separation_m'])} m",
+        f"summary: {summary_path}; recording: {recording} (replay: rerun {recording})", file=status
+    )
+    when = f" at t={summary['sim_time_s']:.1f} s" if summary["sim_time_s"] else ""
+    print(
+        f"{scenario.name}: MISSION {summary['outcome'].upper().replace('_', ' ')}{when}: "
+        f"{summary['reason']}; collisions uav={summary['collisions_uav']} "
+        f"obstacle={summary['collisions_obstacle']}, "
+        f"min separation {_fmt(summary['min_separation_m'], ' m')}; exit code {code}",
         file=status,
     )
-    print(f"summary: {summary_path}; replay with: rerun {out_dir / 'run.rrd'}", file=status)
-    if args.json:
-        print(json.dumps(result, indent=2))
-    return LIVE_EXIT_CODES[summary["outcome"]]
+    return code
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -285,6 +325,24 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default="runs/live", help="output directory (default runs/live)")
     run.add_argument(
         "--speedup", type=float, default=1.0, help="SITL time speed-up factor (default 1)"
+    )
+    viewer = run.add_mutually_exclusive_group()
+    viewer.add_argument(
+        "--viewer", action="store_true", help="also show the run live in a spawned rerun viewer"
+    )
+    viewer.add_argument(
+        "--connect",
+        metavar="URL",
+        help="also stream the run to a running rerun viewer, e.g. "
+        "rerun+http://127.0.0.1:9876/proxy",
+    )
+    run.add_argument(
+        "--attach",
+        nargs="+",
+        metavar="CONN",
+        help="fly these vehicles instead of starting sitl-fleet: one MAVLink connection per "
+        "vehicle (vehicle k = the k-th, e.g. udpout:127.0.0.1:5760); the GCS watches "
+        "udpout: ones over its own link, others through their agent's state on the bus",
     )
     run.add_argument("--json", action="store_true", help="also print the summary on stdout")
     run.set_defaults(handler=cmd_run)

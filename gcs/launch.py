@@ -5,7 +5,8 @@ runs in its own session: a Ctrl-C at the terminal reaches only the parent, which
 the swarm and ends the children itself.
 
 The fleet and the agents start in two steps so the caller can open its own bus session (on
-`endpoint(0)`, which every agent connects to) before the agents come up.
+`endpoint(0)`, which every agent connects to) before the agents come up. Attached (`attach`,
+one MAVLink connection per vehicle), no fleet is started: agent k flies the k-th connection.
 """
 
 from __future__ import annotations
@@ -20,10 +21,22 @@ from pathlib import Path
 
 from agent import frames
 from gcs.scenario import Scenario, initial_states
-from sitl.testing import FleetProcess
+from sitl.process import FleetProcess
 
 GCS_SLOT = 0
 """Endpoint slot of the ground station's (or observer's) own bus session."""
+
+
+def udp_client_address(connection: str) -> tuple[str, int] | None:
+    """(host, port) of a `udpout:HOST:PORT` connection, the one kind of link a second client (the
+    ground station) can open to the same vehicle port; None for any other connection."""
+    kind, sep, rest = connection.partition(":")
+    host, sep2, port = rest.rpartition(":")
+    if kind != "udpout" or not sep or not sep2 or not host or not port.isdigit():
+        return None
+    if not 0 < int(port) < 65536:
+        return None
+    return host, int(port)
 
 
 def free_port() -> int:
@@ -45,13 +58,16 @@ class SwarmLauncher:
         mission_path: Path | None = None,
         agent_args: Sequence[str] = (),
         ready_after_s: float = 2.0,
+        attach: Sequence[str] = (),
     ) -> None:
-        """mission_path: passed to the agents as --mission; None: they wait for it on the bus."""
+        """mission_path: passed to the agents as --mission; None: they wait for it on the bus.
+        attach: one MAVLink connection per vehicle (vehicle k = the k-th); no fleet is started."""
         self.workdir, self.swarm, self.scenario = workdir, swarm, scenario
         self.speedup, self.seed, self.mission_path = speedup, seed, mission_path
         self.agent_args = tuple(agent_args)
         self.ready_after_s = ready_after_s
-        self.n = scenario.swarm.n
+        self.attach = tuple(attach)
+        self.n = len(self.attach) if self.attach else scenario.swarm.n
         lat, lon, alt = scenario.geo.origin
         self.origin = frames.GeoPoint(lat, lon, alt)
         self.agents: dict[int, subprocess.Popen[bytes]] = {}
@@ -71,9 +87,20 @@ class SwarmLauncher:
         return self._fleet
 
     @property
+    def connections(self) -> dict[int, str]:
+        """The MAVLink connection each agent flies, by agent id."""
+        if self.attach:
+            return dict(enumerate(self.attach, start=1))
+        return {k: f"udpout:{host}:{port}" for k, (host, port) in self.fleet.addresses.items()}
+
+    @property
     def addresses(self) -> dict[int, tuple[str, int]]:
-        """MAVLink UDP address of each vehicle, by system id."""
-        return self.fleet.addresses
+        """MAVLink UDP address of each vehicle the ground station can open its own link to, by
+        agent id: every fleet vehicle; attached, those given as udpout:HOST:PORT."""
+        if not self.attach:
+            return self.fleet.addresses
+        found = {k: udp_client_address(conn) for k, conn in self.connections.items()}
+        return {k: address for k, address in found.items() if address is not None}
 
     def __enter__(self) -> SwarmLauncher:
         return self
@@ -98,25 +125,28 @@ class SwarmLauncher:
                 new_session=True,
             )
         )  # fmt: skip
-        # Registered after the fleet, so it runs first on close: agents end before vehicles.
-        self._stack.callback(self.stop_agents)
 
-    def start_agents(self) -> None:
+    def start_agents(self, target_systems: dict[int, int] | None = None) -> None:
+        """target_systems: a vehicle's MAVLink system id where it is not its agent id."""
         for k in range(1, self.n + 1):
-            self.start_agent(k)
+            self.start_agent(k, (target_systems or {}).get(k))
 
-    def start_agent(self, k: int) -> None:
-        host, port = self.addresses[k]
+    def start_agent(self, k: int, target_system: int | None = None) -> None:
         args = [
-            sys.executable, "-m", "agent.cli", "--id", str(k), "--mavlink", f"udpout:{host}:{port}",
+            sys.executable, "-m", "agent.cli", "--id", str(k), "--mavlink", self.connections[k],
             "--swarm", self.swarm, "--zenoh-listen", self.endpoint(k), "--log-level", "INFO",
             *self.agent_args,
         ]  # fmt: skip
+        if target_system is not None and target_system != k:
+            args += ["--target-system", str(target_system)]
         if self.mission_path is not None:
             args += ["--mission", str(self.mission_path)]
         for j in range(self.n + 1):
             if j != k:
                 args += ["--zenoh-connect", self.endpoint(j)]
+        if not self.agents:
+            # Registered after the fleet, so it runs first on close: agents end before vehicles.
+            self._stack.callback(self.stop_agents)
         log = (self.workdir / f"agent{k}.log").open("wb")
         self._stack.callback(log.close)
         self.agents[k] = subprocess.Popen(

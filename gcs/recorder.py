@@ -5,9 +5,11 @@ layers are written:
 
 - for the viewer: `world/...` (map: obstacles, target, vehicles, DTG arcs, MPC predictions),
   `metrics/...`, `distances/<id_i>/<id_j>`, `controls/...`, `solver/...`, `state/...`, `events`;
+  a live run adds each agent's own diagnostics, `diag/<series>/<id>` (`DIAG_SERIES`), on the
+  time of the agent's tick rather than the GCS's;
 - for tools: `trace/mission` (static) and `trace/frame` (one row per tick), the `SwarmFrame`
   fields in float64, so `load_run` gives back exactly what was logged (the viewer layer stores
-  positions as float32).
+  positions as float32); `load_run` reads the `diag/` series back too.
 
 Frames are buffered and sent column-wise every `batch_frames` ticks: one `send_columns` per
 entity per batch costs about what one `log` call costs, which keeps recording out of the
@@ -17,6 +19,8 @@ simulator's real-time budget. A live ground station passes a small `batch_frames
 from __future__ import annotations
 
 import logging
+import socket
+import sys
 import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -67,6 +71,21 @@ _FRAME_FLOAT = ("positions", "speeds", "headings", "u_speed", "u_heading", "solv
 _FRAME_INT = ("arcs", "subswarm")
 _FRAME_BOOL = ("arc_visible", "slack_used", "fallback")
 
+DIAG_SERIES = (
+    "solve_ms",
+    "tick_ms",
+    "slack",
+    "fallback",
+    "active_constraints",
+    "visible_neighbours",
+    "missed_deadlines",
+)
+"""An agent's per-tick diagnostics as recorded by a live run (`log_diag`): MPC solve and whole
+tick time (ms), slack used and fallback flown (0/1), threats constrained, visible neighbours
+and missed deadlines so far (counts)."""
+_DIAG_FLUSH_SAMPLES = 2000
+"""Diagnostics buffered beyond this are sent even if no frame batch is due."""
+
 
 def vehicle_path(agent_id: int) -> str:
     """Entity path of one vehicle on the map."""
@@ -78,9 +97,36 @@ def distance_path(id_i: int, id_j: int) -> str:
     return f"distances/{id_i}/{id_j}"
 
 
-def default_blueprint() -> rrb.Blueprint:
-    """Map on the left; d_mean, distances and solver health on the right; controls and events
-    in tabs, so `rerun run.rrd` opens ready to read."""
+def diag_path(series: str, agent_id: int) -> str:
+    """Entity path of one agent's diagnostic series (one of `DIAG_SERIES`)."""
+    return f"diag/{series}/{agent_id}"
+
+
+def default_blueprint(*, live: bool = False) -> rrb.Blueprint:
+    """Map on the left; d_mean, distances and solver health on the right; the rest in tabs, so
+    `rerun run.rrd` opens ready to read. live: solver health from the agents' own diagnostics
+    (and no controls tab: agents do not publish their command); else from the simulator's."""
+    source = "diag" if live else "solver"
+    health: list[rrb.TimeSeriesView] = [
+        rrb.TimeSeriesView(origin=f"{source}/solve_ms", name="MPC solve ms"),
+        rrb.TimeSeriesView(
+            origin=source, contents=["$origin/slack/**", "$origin/fallback/**"],
+            name="Slack / fallback",
+        ),
+    ]  # fmt: skip
+    if live:
+        health += [
+            rrb.TimeSeriesView(origin="diag/tick_ms", name="Agent tick ms"),
+            rrb.TimeSeriesView(origin="diag/active_constraints", name="Active constraints"),
+            rrb.TimeSeriesView(origin="diag/visible_neighbours", name="Visible neighbours"),
+            rrb.TimeSeriesView(origin="diag/missed_deadlines", name="Missed deadlines"),
+        ]
+    else:
+        health += [
+            rrb.TimeSeriesView(origin="controls/u_heading", name="u_psi"),
+            rrb.TimeSeriesView(origin="controls/u_speed", name="u_V"),
+        ]
+    health.append(rrb.TimeSeriesView(origin="state/speed", name="Speed"))
     return rrb.Blueprint(
         rrb.Horizontal(
             # Origin at the root so the y-flip logged on "world" applies (a transform logged
@@ -89,18 +135,9 @@ def default_blueprint() -> rrb.Blueprint:
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="metrics", name="d_mean vs d_bar"),
                 rrb.TimeSeriesView(origin="distances", name="Pairwise distances"),
-                rrb.Tabs(
-                    rrb.TimeSeriesView(origin="solver/solve_ms", name="MPC solve ms"),
-                    rrb.TimeSeriesView(
-                        origin="solver",
-                        contents=["$origin/slack/**", "$origin/fallback/**"],
-                        name="Slack / fallback",
-                    ),
-                    rrb.TimeSeriesView(origin="controls/u_heading", name="u_psi"),
-                    rrb.TimeSeriesView(origin="controls/u_speed", name="u_V"),
-                    rrb.TimeSeriesView(origin="state/speed", name="Speed"),
-                    rrb.TextLogView(origin="events", name="Events"),
-                ),
+                rrb.Tabs(*health),
+                rrb.TextLogView(origin="events", name="Events"),
+                row_shares=[2, 2, 2, 1],
             ),
             column_shares=[3, 2],
         ),
@@ -172,25 +209,50 @@ def _arc_segments(f: SwarmFrame, visible: bool) -> list[FloatArray]:
 # ---------------------------------------------------------------------------------------------
 # Sinks: the .rrd file always; a viewer optionally (issue 5's --viewer / --connect).
 
-SinkFactory = Callable[[], Sequence[LogSinkLike]]
-"""Called once when the recorder opens; returns the extra sinks (besides the .rrd file)."""
+SinkFactory = Callable[[rr.RecordingStream], Sequence[LogSinkLike]]
+"""Called once with the recording when the recorder opens; returns the extra sinks (besides
+the .rrd file)."""
+
+
+def check_viewer_url(url: str) -> str:
+    """`url` if rerun accepts it as a viewer's gRPC address (rerun+http://HOST:PORT/proxy);
+    ValueError naming the problem otherwise."""
+    try:
+        rr.GrpcSink(url)  # parses the address; connects only once it is a recording's sink
+    except RuntimeError as exc:
+        raise ValueError(f"--connect {url!r}: {exc}") from None
+    return url
+
+
+def _rerun_executable() -> str | None:
+    """The `rerun` beside the running interpreter (a venv's bin/ is often not on PATH)."""
+    candidate = Path(sys.executable).parent / "rerun"
+    return str(candidate) if candidate.is_file() else None
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(1.0)
+        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 def viewer_sinks(
     *, spawn: bool = False, connect_url: str | None = None, port: int = 9876
 ) -> SinkFactory:
-    """Extra sinks for a live viewer: `spawn` starts a local viewer, `connect_url` streams to a
-    running one (e.g. "rerun+http://127.0.0.1:9876/proxy")."""
+    """Extra sinks for a live viewer: `spawn` starts a local viewer (left open for the user when
+    the run ends) unless one already listens on `port`; `connect_url` streams to a running one
+    (e.g. "rerun+http://127.0.0.1:9876/proxy")."""
 
-    def factory() -> list[LogSinkLike]:
-        sinks: list[LogSinkLike] = []
+    def factory(rec: rr.RecordingStream) -> list[LogSinkLike]:
         url = connect_url
         if spawn and url is None:
-            rr.spawn(port=port, connect=False)
+            rr.spawn(port=port, connect=False, recording=rec, executable_path=_rerun_executable())
+            if not _listening(port):
+                # e.g. no display: an unreachable sink would only hold up the end of the run
+                _log.warning("recorder: the rerun viewer did not start; recording to file only")
+                return []
             url = f"rerun+http://127.0.0.1:{port}/proxy"
-        if url is not None:
-            sinks.append(rr.GrpcSink(url))
-        return sinks
+        return [rr.GrpcSink(url)] if url is not None else []
 
     return factory
 
@@ -221,7 +283,8 @@ class RunRecorder:
         path: the .rrd file to write (overwritten).
         recording_id: rerun recording id; a random UUID if None.
         name: recording name shown in the viewer (e.g. "s1_n5-seed3").
-        extra_sinks: more sinks next to the file, e.g. `viewer_sinks(spawn=True)`.
+        extra_sinks: more sinks next to the file, e.g. `viewer_sinks(spawn=True)`, called with
+            the recording stream.
         blueprint: viewer layout; `default_blueprint()` if None.
         batch_frames: ticks buffered before they are sent column-wise; 1-5 for live viewing
             (each batch costs ~0.1-0.2 ms per entity, N=10 has ~120 entities).
@@ -239,6 +302,8 @@ class RunRecorder:
         self._desired_distance = float("nan")
         self._aircraft_radius = 1.0
         self._buffer: list[SwarmFrame] = []
+        self._diag_buffer: dict[tuple[str, int], list[tuple[float, float]]] = {}
+        self._diag_samples = 0
         self._last_time = 0.0
         self._styled: set[str] = set()
         self._closed = False
@@ -250,7 +315,7 @@ class RunRecorder:
         )
         sinks: list[LogSinkLike] = [rr.FileSink(self.path)]
         if extra_sinks is not None:
-            sinks.extend(extra_sinks())
+            sinks.extend(extra_sinks(self.rec))
         self.rec.set_sinks(*sinks, default_blueprint=blueprint or default_blueprint())
         if name:
             self.rec.send_recording_name(name)
@@ -398,6 +463,23 @@ class RunRecorder:
         except Exception:
             self._failed("log_event")
 
+    def log_diag(self, time_s: float, agent_id: int, values: Mapping[str, float]) -> None:
+        """One agent's diagnostics at `time_s` (its own tick), series name (`DIAG_SERIES`) ->
+        value. Buffered like the frames; unknown names and non-finite values are dropped."""
+        if self._closed:
+            return
+        try:
+            t = float(time_s)
+            for name, value in values.items():
+                v = float(value)
+                if name in DIAG_SERIES and np.isfinite(v):
+                    self._diag_buffer.setdefault((name, int(agent_id)), []).append((t, v))
+                    self._diag_samples += 1
+        except Exception:
+            self._failed("log_diag")
+        if self._diag_samples >= _DIAG_FLUSH_SAMPLES:
+            self._send_diags()
+
     def log_scalars(self, time_s: float, values: Mapping[str, float]) -> None:
         """Extra series (e.g. an agent's diagnostics), entity path -> value, at `time_s`."""
         if self._closed:
@@ -457,6 +539,7 @@ class RunRecorder:
             self.rec.log(path, rr.SeriesLines(names=[name]), static=True)
 
     def _send_buffer(self) -> None:
+        self._send_diags()
         frames, self._buffer = self._buffer, []
         if not frames:
             return
@@ -464,6 +547,17 @@ class RunRecorder:
             self._send_frames(frames)
         except Exception:
             self._failed("send frames")
+
+    def _send_diags(self) -> None:
+        batch, self._diag_buffer, self._diag_samples = self._diag_buffer, {}, 0
+        for (name, agent_id), samples in sorted(batch.items()):
+            path = diag_path(name, agent_id)
+            try:
+                self._style_once(path, f"{name} {agent_id}")
+            except Exception:
+                self._failed(f"style {path}")
+            data = np.array(samples, dtype=np.float64)
+            self._send(path, data[:, 0], list(rr.Scalars.columns(scalars=data[:, 1])))
 
     def _send_frames(self, frames: list[SwarmFrame]) -> None:
         times = np.array([f.time_s for f in frames], dtype=np.float64)
@@ -611,6 +705,15 @@ class RunData:
     """Per tick, (N, n_p, 2) predicted positions."""
     events: list[tuple[float, str, str]] = field(default_factory=list, repr=False)
     """(time_s, level, text) of every logged event, in time order."""
+    diag: dict[tuple[str, int], tuple[FloatArray, FloatArray]] = field(
+        default_factory=dict, repr=False
+    )
+    """(series, agent id) -> (times, values) of a live run's agent diagnostics, in time order."""
+
+    def diag_series(self, series: str, agent_id: int) -> tuple[FloatArray, FloatArray]:
+        """(times, values) of one agent's diagnostic series; empty if it was not recorded."""
+        empty = np.zeros(0, dtype=np.float64)
+        return self.diag.get((series, agent_id), (empty, empty))
 
     @property
     def n(self) -> int:
@@ -658,6 +761,7 @@ def load_run(path: str | Path) -> RunData:
     mission_row: dict[str, NDArray[Any]] = {}
     frame_rows: dict[str, list[NDArray[Any]]] = {}
     events: list[tuple[float, str, str]] = []
+    diag: dict[tuple[str, int], list[tuple[FloatArray, FloatArray]]] = {}
     for chunk in reader.stream():
         entity = chunk.entity_path
         if entity == "/trace/mission":
@@ -681,10 +785,38 @@ def load_run(path: str | Path) -> RunData:
                     frame_rows.setdefault(name, []).extend([np.zeros(0)] * n_rows)
         elif entity.startswith("/events") and not chunk.is_static:
             events.extend(_read_events(chunk))
+        elif entity.startswith("/diag/") and not chunk.is_static:
+            series = _read_diag(chunk)
+            if series is not None:
+                diag.setdefault(series[0], []).append(series[1])
     if "time_s" not in frame_rows and not mission_row:
         raise ValueError(f"{path}: no meshswarm trace (trace/mission, trace/frame) found")
     mission = _mission_from_row(mission_row)
-    return _assemble(mission, frame_rows, sorted(events, key=lambda e: e[0]))
+    run = _assemble(mission, frame_rows, sorted(events, key=lambda e: e[0]))
+    for key, parts in diag.items():
+        times = np.concatenate([t for t, _ in parts])
+        values = np.concatenate([v for _, v in parts])
+        order = np.argsort(times, kind="stable")
+        run.diag[key] = (times[order], values[order])
+    return run
+
+
+def _read_diag(chunk: Any) -> tuple[tuple[str, int], tuple[FloatArray, FloatArray]] | None:
+    """((series, agent id), (times, values)) of one `/diag/<series>/<id>` chunk, or None."""
+    parts = chunk.entity_path.split("/")
+    batch = chunk.to_record_batch()
+    names = batch.schema.names
+    if len(parts) != 4 or parts[2] not in DIAG_SERIES or not parts[3].isdigit():
+        return None
+    if TIMELINE not in names or "Scalars:scalars" not in names:
+        return None
+    t_ns = batch.column(TIMELINE).cast("int64").to_pylist()
+    rows = batch.column("Scalars:scalars").to_pylist()
+    pairs = [
+        (t * 1e-9, float(v[0])) for t, v in zip(t_ns, rows, strict=True) if t is not None and v
+    ]
+    data = np.array(pairs, dtype=np.float64).reshape(-1, 2)
+    return (parts[2], int(parts[3])), (data[:, 0], data[:, 1])
 
 
 def _read_events(chunk: Any) -> list[tuple[float, str, str]]:

@@ -20,7 +20,7 @@ import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -127,6 +127,9 @@ class SwarmSpec:
             _check(self.speed_mps >= 0.0, "speed_mps", "must not be negative")
 
 
+VehicleModel = Literal["ideal", "sitl"]
+
+
 @dataclass(frozen=True)
 class SimOptions:
     """How the in-process simulator degrades the links between agents (the `[sim]` table)."""
@@ -137,11 +140,17 @@ class SimOptions:
     """Delay of every state message between agents."""
     loss_probability: float = 0.0
     """Probability that one state message is lost, in [0, 1]."""
+    vehicle: VehicleModel = "ideal"
+    """"ideal": eq. 1 flies the guidance inputs exactly (the paper); "sitl": the built-in SITL's
+    closed loop follows the agent's velocity setpoints, as in a live run."""
+    actuation_delay_s: float = 0.0
+    """With vehicle = "sitl": delay from a state measured to its setpoint taking effect."""
 
     def __post_init__(self) -> None:
         _check(self.comm_range_m > 0.0, "comm_range_m", "must be positive")
         _check(self.latency_s >= 0.0, "latency_s", "must not be negative")
         _check(0.0 <= self.loss_probability <= 1.0, "loss_probability", "must lie within [0, 1]")
+        _check(0.0 <= self.actuation_delay_s <= 2.0, "actuation_delay_s", "must lie within [0, 2]")
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,10 @@
 """The in-process simulator: every agent's guidance tick against the eq. 1 fleet model, with the
 bus and the sockets left out, measured and optionally recorded.
 
+The vehicles fly eq. 1 with the guidance inputs applied exactly (the paper's ideal flight
+control), or, with `[sim] vehicle = "sitl"`, the built-in SITL's closed loop following each
+agent's velocity setpoints after an actuation delay, as the vehicles of a live run do.
+
 Each agent decides from what it has heard of the others. By default every agent hears every
 other's latest state (one shared triangulation then serves all); a communication range, a
 latency and a loss probability can be set per scenario, and each agent then builds its own.
@@ -20,11 +24,13 @@ from numpy.typing import NDArray
 
 from agent.guidance.mpc import SolveStatus, TrackingMpc
 from agent.guidance.saa import Topology, d_mean, swarm_topology
+from agent.guidance.setpoint import SetpointShaper
 from agent.guidance.tick import Mission, TickResult, agent_tick
 from gcs.metrics import RunMetrics
 from gcs.scenario import Scenario, initial_states
 from gcs.trace import MissionGeometry, SwarmFrame
 from sitl.model import HEADING, SPEED, step_fleet_traced
+from sitl.plant import SetpointFleet
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -134,6 +140,18 @@ def simulate(
     mission = Mission(scenario.target_array, scenario.obstacle_array)
     obstacles = mission.obstacles
     controllers = [TrackingMpc(params) for _ in range(n)]
+    plant: SetpointFleet | None = None
+    shapers: list[SetpointShaper] = []
+    if scenario.sim.vehicle == "sitl":
+        plant = SetpointFleet(
+            states, limits, scenario.geo.altitude_m, scenario.sim.actuation_delay_s
+        )
+        shapers = [
+            SetpointShaper(
+                dt, params.speed_max_mps, params.velocity_lag_s, params.accel_tangential_max_mps2
+            )
+            for _ in range(n)
+        ]
     knowledge = Knowledge(
         n,
         scenario.sim.comm_range_m,
@@ -161,9 +179,14 @@ def simulate(
         knowledge.deliver(now, states)
         shared = truth if knowledge.perfect else None
         results: list[TickResult] = []
+        measured = plant.velocities() if plant is not None else None
+        setpoints = np.zeros((n, 2))
         for i in range(n):
             began = wall_clock()
-            result = _tick_one(i, now, states, knowledge, mission, controllers[i], shared)
+            base = shapers[i].base(measured[i]) if measured is not None else None
+            result = _tick_one(i, now, states, knowledge, mission, controllers[i], shared, base)
+            if base is not None:
+                setpoints[i] = shapers[i](base, result.solution.accel)
             tick_ms.append(1e3 * (wall_clock() - began))
             results.append(result)
             solver_ms.append(result.solution.solver_ms)
@@ -186,9 +209,14 @@ def simulate(
         if np.linalg.norm(positions.mean(axis=0) - mission.target) <= scenario.arrival_radius_m:
             arrived_at = now
             break
-        states, trace = step_fleet_traced(
-            states, u_speed, u_heading, limits, dt, dt / steps_per_tick
-        )
+        if plant is not None:
+            plant.command(setpoints)
+            trace = plant.advance(dt)
+            states = plant.horizontal.copy()
+        else:
+            states, trace = step_fleet_traced(
+                states, u_speed, u_heading, limits, dt, dt / steps_per_tick
+            )
         metrics.observe_positions(trace, obstacles)
     sim_time = arrived_at if arrived_at is not None else (tick + 1) * dt
     summary = run_summary(
@@ -259,13 +287,18 @@ def _tick_one(
     mission: Mission,
     controller: TrackingMpc,
     shared: Topology | None,
+    setpoint: FloatArray | None = None,
 ) -> TickResult:
     if shared is not None:
         return agent_tick(
-            i, states[:, :2], states[:, SPEED], states[:, HEADING], mission, controller, shared
-        )
+            i, states[:, :2], states[:, SPEED], states[:, HEADING], mission, controller, shared,
+            setpoint,
+        )  # fmt: skip
     rows, known = knowledge.view(i, now, states)
-    result = agent_tick(0, known[:, :2], known[:, SPEED], known[:, HEADING], mission, controller)
+    result = agent_tick(
+        0, known[:, :2], known[:, SPEED], known[:, HEADING], mission, controller,
+        setpoint_velocity=setpoint,
+    )  # fmt: skip
     # Report neighbours as fleet rows, not as rows of this agent's private view.
     return TickResult(
         result.u_speed,

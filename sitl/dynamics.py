@@ -26,6 +26,7 @@ conventions are applied by `agent.frames` at the protocol boundary. Pure: numpy 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -247,6 +248,34 @@ def step(state: FleetState, cmd: FleetCommands, model: FleetModel, dt: float) ->
 
     accel = (velocity_of(hz) - velocity_of(state.horizontal)) / dt
     return FleetState(horizontal=hz, alt=alt, climb=climb, yaw=yaw, yaw_rate=rate, accel=accel)
+
+
+def stream_course_rate(
+    before: tuple[float, float] | None,
+    after: tuple[float, float] | None,
+    period_s: float,
+    limit_rps: float,
+) -> float:
+    """Turn rate of a stream of horizontal velocity setpoints (east, north) period_s apart,
+    capped at limit_rps; 0 when either is nearly still or they are not a stream."""
+    if before is None or after is None or period_s <= 0.0:
+        return 0.0
+    if math.hypot(*before) < 0.1 or math.hypot(*after) < 0.1:
+        return 0.0
+    turn = float(wrap_angle(math.atan2(after[1], after[0]) - math.atan2(before[1], before[0])))
+    return min(max(turn / period_s, -limit_rps), limit_rps)
+
+
+def turned_setpoint(
+    v_east: float, v_north: float, course_rate: float, age_s: float, period_s: float
+) -> tuple[float, float, float]:
+    """(v_east, v_north, course-rate feed-forward) of a turning setpoint stream age_s after its
+    last setpoint: until the next one is due its course is predicted on at the stream's rate,
+    and the rate is fed forward, so the vehicle's course does not lag behind the stream."""
+    if course_rate == 0.0 or age_s >= period_s:
+        return v_east, v_north, 0.0
+    c, s = math.cos(course_rate * age_s), math.sin(course_rate * age_s)
+    return c * v_east - s * v_north, s * v_east + c * v_north, course_rate
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 
 from agent import frames
-from sitl import telemetry
+from sitl import dynamics, telemetry
 from sitl.dynamics import Snapshot
 from sitl.mav import Message, dialect
 from sitl.params import ParamError, ParamStore
@@ -287,13 +287,9 @@ class Vehicle:
             alt_t = sp.position[2]
         elif sp.velocity is not None:
             ve, vn, up = sp.velocity
-            age = now_s - sp.received_s
-            if sp.course_rate != 0.0 and age < sp.period_s:
-                # A stream of setpoints that turns: predict its course until the next one is
-                # due, and feed its turn rate forward, so the course does not lag behind it.
-                ff = sp.course_rate
-                c, s_ = math.cos(ff * age), math.sin(ff * age)
-                ve, vn = c * ve - s_ * vn, s_ * ve + c * vn
+            ve, vn, ff = dynamics.turned_setpoint(
+                ve, vn, sp.course_rate, now_s - sp.received_s, sp.period_s
+            )
             if abs(up) > CLIMB_HOLD_EPS_MPS:
                 climb, self._alt_hold = up, None
             else:
@@ -668,10 +664,11 @@ class Vehicle:
         gap = now_s - previous.received_s if previous is not None else math.inf
         period = gap if 0.0 < gap <= STREAM_PERIOD_MAX_S else 0.0
         course_rate = 0.0
-        if period > 0.0 and previous is not None:
-            course_rate = _course_rate(previous.velocity, velocity, period)
-            limit = self.params.limits().turn_rate_max_rps
-            course_rate = min(max(course_rate, -limit), limit)
+        if previous is not None and previous.velocity is not None and velocity is not None:
+            course_rate = dynamics.stream_course_rate(
+                previous.velocity[:2], velocity[:2], period,
+                self.params.limits().turn_rate_max_rps,
+            )  # fmt: skip
         self.setpoint = Setpoint(
             position, velocity, yaw, yaw_rate, now_s, echo, period, course_rate
         )
@@ -773,18 +770,6 @@ class Vehicle:
     def _on_timesync(self, msg: Message, snap: Snapshot, now_s: float, out: Outbox) -> None:
         if msg.tc1 == 0:
             out.to_sender.append(dialect.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1))
-
-
-def _course_rate(
-    before: tuple[float, float, float] | None, after: tuple[float, float, float] | None, dt: float
-) -> float:
-    """Turn rate of the horizontal velocity between two setpoints; 0 if either is ~still."""
-    if before is None or after is None:
-        return 0.0
-    if math.hypot(before[0], before[1]) < 0.1 or math.hypot(after[0], after[1]) < 0.1:
-        return 0.0
-    turn = math.atan2(after[1], after[0]) - math.atan2(before[1], before[0])
-    return frames.wrap_pi(turn) / dt
 
 
 def _param_name(raw: object) -> str:

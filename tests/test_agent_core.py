@@ -11,12 +11,12 @@ import pytest
 
 from agent import frames, wire
 from agent.cli import CliError, build_parser, config_from_args, main
-from agent.loop import Guidance, MissionSpec, SetpointShaper
+from agent.guidance.setpoint import SetpointShaper
+from agent.loop import Guidance, MissionSpec
 from agent.mavlink_link import (
     VELOCITY_YAW_RATE_MASK,
     Autopilot,
     FlightMode,
-    OwnState,
     PositionFix,
     custom_mode,
     dialect,
@@ -81,16 +81,16 @@ def test_velocity_setpoint_is_ned_with_clockwise_yaw_rate() -> None:
 
 def test_ideal_setpoint_is_the_planned_velocity_one_period_on() -> None:
     shaper = SetpointShaper(dt=0.2, speed_max=10.0)
-    base = shaper.base(moving(5.0, 0.0))
+    base = shaper.base(np.array([5.0, 0.0]))
     assert shaper(base, np.array([2.0, 1.0])) == pytest.approx((5.4, 0.2))
     # No lag: always from the measurement, however far the last setpoint was.
-    assert shaper(shaper.base(moving(5.0, 0.0)), np.zeros(2)) == pytest.approx((5.0, 0.0))
+    assert shaper(shaper.base(np.array([5.0, 0.0])), np.zeros(2)) == pytest.approx((5.0, 0.0))
     # Capped at the top speed, direction kept.
-    ve, vn = shaper(shaper.base(moving(9.5, 0.0)), np.array([10.0, 0.0]))
+    ve, vn = shaper(shaper.base(np.array([9.5, 0.0])), np.array([10.0, 0.0]))
     assert (ve, vn) == pytest.approx((10.0, 0.0))
     # Stopped, the MPC braking "backwards" becomes a setpoint backwards, not a stop
     # (with u_V, u_psi a stopped vehicle facing an obstacle could never leave).
-    ve, vn = shaper(shaper.base(moving(0.0, 0.0)), np.array([-10.0, 2.0]))
+    ve, vn = shaper(shaper.base(np.array([0.0, 0.0])), np.array([-10.0, 2.0]))
     assert (ve, vn) == pytest.approx((-2.0, 0.4))
 
 
@@ -194,21 +194,16 @@ def test_cli_builds_config() -> None:
     assert config_from_args(build_parser().parse_args(args_base[:4])).wait_go  # bus mission
 
 
-def moving(v_east: float, v_north: float) -> OwnState:
-    fix = PositionFix(0, ORIGIN, 20.0, (v_north, v_east, 0.0), None)
-    return own_state(fix, None, ORIGIN)
-
-
 def test_shaper_with_lag_integrates_on_its_own_setpoints_and_rebases_on_drift() -> None:
     shaper = SetpointShaper(dt=0.2, speed_max=10.0, lag_s=0.5, accel_max=10.0)
     assert shaper.rebase_error_mps == pytest.approx(6.5)
     # The vehicle (still at 5 m/s) lags; the setpoint keeps the acceleration the plan asked for.
     speeds = []
     for _ in range(3):
-        speeds.append(shaper(shaper.base(moving(5.0, 0.0)), np.array([2.0, 0.0]))[0])
+        speeds.append(shaper(shaper.base(np.array([5.0, 0.0])), np.array([2.0, 0.0]))[0])
     assert speeds == pytest.approx([5.4, 5.8, 6.2])
     # Farther apart than the lag explains: start again from the measurement.
-    base = shaper.base(moving(0.0, -3.0))
+    base = shaper.base(np.array([0.0, -3.0]))
     assert base == pytest.approx([0.0, -3.0]) and shaper.rebases == 1
     shaper.reset()
-    assert shaper.base(moving(1.0, 1.0)) == pytest.approx([1.0, 1.0])
+    assert shaper.base(np.array([1.0, 1.0])) == pytest.approx([1.0, 1.0])

@@ -11,7 +11,7 @@ import pytest
 
 from agent import frames
 from agent.mavlink_link import FlightMode, LinkError, MavlinkLink, Message, own_state
-from sitl.testing import FleetProcess
+from sitl.process import FleetProcess
 
 ORIGIN = frames.GeoPoint(40.8518, 14.2681, 0.0)
 OFFSET = (30.0, 40.0)  # the vehicle's home, east/north of the mission origin

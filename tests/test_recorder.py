@@ -10,8 +10,11 @@ import pytest
 import rerun as rr
 
 from gcs.recorder import (
+    DIAG_SERIES,
     RunRecorder,
+    check_viewer_url,
     default_blueprint,
+    diag_path,
     distance_path,
     load_run,
     pairwise_distances,
@@ -183,14 +186,52 @@ def test_blueprint_is_saved_with_the_recording(tmp_path: Path) -> None:
     assert recording.recording_id == "test-run"
     assert len(reader.blueprints()) == 1
     assert isinstance(default_blueprint(), rr.blueprint.Blueprint)
+    assert isinstance(default_blueprint(live=True), rr.blueprint.Blueprint)
 
 
 def test_extra_sinks_receive_the_same_data(tmp_path: Path) -> None:
     frames = _frames(3)
-    _record(tmp_path / "run.rrd", frames, extra_sinks=lambda: [rr.FileSink(tmp_path / "tee.rrd")])
-    a, b = load_run(tmp_path / "run.rrd"), load_run(tmp_path / "tee.rrd")
+    tee = tmp_path / "tee.rrd"
+    _record(tmp_path / "run.rrd", frames, extra_sinks=lambda rec: [rr.FileSink(tee)])
+    a, b = load_run(tmp_path / "run.rrd"), load_run(tee)
     np.testing.assert_array_equal(a.positions, b.positions)
     np.testing.assert_array_equal(a.times, b.times)
+
+
+def test_agent_diagnostics_read_back_as_their_own_series(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    logged: dict[tuple[str, int], list[tuple[float, float]]] = {}
+    with RunRecorder(tmp_path / "run.rrd", recording_id="d", batch_frames=2) as rec:
+        rec.log_mission(_mission())
+        frames = _frames(4)
+        for frame in frames:
+            rec.log_frame(frame)
+            for agent_id in (3, 5):
+                # an agent ticks on its own clock, between the GCS's frames
+                t = frame.time_s + 0.05 * agent_id / 5
+                values = {name: float(rng.uniform(0.0, 9.0)) for name in DIAG_SERIES}
+                for name, v in values.items():
+                    logged.setdefault((name, agent_id), []).append((t, v))
+                rec.log_diag(t, agent_id, {**values, "no_such_series": 1.0})
+        rec.log_diag(9.0, 3, {"solve_ms": float("nan")})  # dropped: not a value
+    assert rec.errors == 0
+    run = load_run(tmp_path / "run.rrd")
+    assert {key for key in run.diag} == set(logged)
+    for (name, agent_id), samples in logged.items():
+        times, values = run.diag_series(name, agent_id)
+        np.testing.assert_allclose(times, [t for t, _ in samples], atol=1e-9)
+        np.testing.assert_allclose(values, [v for _, v in samples])
+    assert run.diag_series("solve_ms", 7)[0].size == 0  # agent 7 sent none
+    assert run.positions.shape == (4, 4, 2)  # the frames are untouched
+    chunks = {c.entity_path for c in rr.chunk.RrdReader(tmp_path / "run.rrd").stream()}
+    assert "/" + diag_path("tick_ms", 5) in chunks
+
+
+def test_a_viewer_address_is_checked_before_use() -> None:
+    url = "rerun+http://127.0.0.1:9876/proxy"
+    assert check_viewer_url(url) == url
+    with pytest.raises(ValueError, match="scheme"):
+        check_viewer_url("http://127.0.0.1:9876/proxy")
 
 
 def test_odd_input_does_not_raise(tmp_path: Path) -> None:

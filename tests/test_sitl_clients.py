@@ -20,7 +20,8 @@ from typing import Any
 import pytest
 
 from sitl.mav import dialect
-from sitl.testing import FleetProcess, UdpClient
+from sitl.process import FleetProcess
+from sitl.testing import UdpClient
 
 GUIDED = 4
 

@@ -20,7 +20,8 @@ import numpy as np
 import pytest
 
 from sitl.mav import Message, SigningConfig, dialect, passphrase_key
-from sitl.testing import FleetProcess, UdpClient, hostile_message
+from sitl.process import FleetProcess
+from sitl.testing import UdpClient, hostile_message
 
 GUIDED = 4
 ACCEPTED = dialect.MAV_RESULT_ACCEPTED

@@ -1,0 +1,53 @@
+"""From the MPC's first move to the velocity setpoint a vehicle flies over the next period.
+Shared by the agent process and the in-process simulator's SITL vehicle."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+class SetpointShaper:
+    """Turns the MPC's first move into the velocity setpoint of the next period.
+
+    The MPC plans in the mission frame with accelerations as moves (eq. 13), so the setpoint is
+    the velocity its plan reaches one period on, w1 = w0 + a dt, in the mission frame. With an
+    ideal vehicle (`lag_s` 0) w0 is the measured velocity. With a velocity lag the move is the
+    acceleration of the setpoint itself, which the vehicle follows: w0 is the previous setpoint,
+    re-based on the measurement when the two drift apart by more than the lag can explain
+    (start, a vehicle that did not follow). A Cartesian setpoint, unlike one built from u_V and
+    u_psi (eq. 22), keeps its direction at low speed: a vehicle stopped in front of an obstacle
+    can still be sent back or sideways.
+    """
+
+    def __init__(
+        self, dt: float, speed_max: float, lag_s: float = 0.0, accel_max: float = 10.0
+    ) -> None:
+        self.dt, self.speed_max, self.lag_s = dt, speed_max, lag_s
+        self.rebase_error_mps = 1.5 + accel_max * lag_s
+        self._last: FloatArray | None = None
+        self.rebases = 0
+
+    def reset(self) -> None:
+        self._last = None
+
+    def base(self, measured: FloatArray) -> FloatArray:
+        """w0: the velocity setpoint the vehicle is following (mission frame, m/s), given its
+        measured velocity (2,)."""
+        if self.lag_s <= 0.0 or self._last is None:
+            return measured
+        if float(np.linalg.norm(self._last - measured)) > self.rebase_error_mps:
+            self.rebases += 1
+            return measured
+        return self._last.copy()
+
+    def __call__(self, base: FloatArray, accel: FloatArray) -> tuple[float, float]:
+        """(v_east, v_north) = base + accel dt, no faster than speed_max."""
+        setpoint = base + accel * self.dt
+        speed = float(np.linalg.norm(setpoint))
+        if speed > self.speed_max:
+            setpoint *= self.speed_max / speed
+        self._last = setpoint
+        return float(setpoint[0]), float(setpoint[1])

@@ -1,0 +1,108 @@
+"""The built-in SITL's closed loop without MAVLink: a fleet airborne at one altitude, flown by
+streams of horizontal velocity setpoints, each taking effect after an actuation delay.
+
+This is what the in-process simulator flies when a scenario asks for the SITL's vehicle
+(`[sim] vehicle = "sitl"`): the same `sitl.dynamics` response and the same treatment of a
+turning setpoint stream as `sitl.vehicle` in GUIDED, so a live run's flight can be reproduced
+deterministically and fast. The delay stands for the wall-clock latency of the live chain
+(telemetry -> agent -> setpoint), which a SITL running K times faster sees K times longer.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl import dynamics
+from sitl.model import STATE_WIDTH, VehicleLimits, velocity_of
+
+FloatArray = NDArray[np.float64]
+
+
+class SetpointFleet:
+    """N vehicles holding altitude, each following its latest velocity setpoint (ENU, m/s)."""
+
+    def __init__(
+        self,
+        states: FloatArray,
+        limits: VehicleLimits,
+        altitude_m: float,
+        delay_s: float = 0.0,
+        gains: dynamics.Gains | None = None,
+        physics_dt: float = 0.02,
+    ) -> None:
+        """states: (N, 4) initial (east, north, speed, course) as in `sitl.model`."""
+        n = states.shape[0]
+        if states.shape != (n, STATE_WIDTH):
+            raise ValueError(f"states must be (N, {STATE_WIDTH})")
+        if delay_s < 0.0 or physics_dt <= 0.0:
+            raise ValueError("delay must not be negative and the physics step must be positive")
+        self.limits = limits
+        self.delay_s, self.physics_dt = delay_s, physics_dt
+        self.model = dynamics.FleetModel([limits] * n, [gains or dynamics.Gains()] * n)
+        self.state = dynamics.FleetState.zeros(n)
+        self.state.horizontal[:] = states
+        self.state.alt[:] = altitude_m
+        self.state.yaw[:] = states[:, 3]
+        self.commands = dynamics.FleetCommands.hold(n)
+        self.commands.motors_on[:] = True
+        self.commands.alt_target[:] = altitude_m
+        self.now_s = 0.0
+        # Already flying: each vehicle holds its initial velocity until its first setpoint.
+        self._setpoints = velocity_of(states)
+        self._received_s = np.zeros(n)
+        self._period_s = np.zeros(n)
+        self._course_rate = np.zeros(n)
+        self._pending: deque[tuple[float, FloatArray]] = deque()
+
+    @property
+    def horizontal(self) -> FloatArray:
+        """(N, 4) east, north, speed, course now."""
+        return self.state.horizontal
+
+    def velocities(self) -> FloatArray:
+        """(N, 2) measured velocity, east and north."""
+        return velocity_of(self.state.horizontal)
+
+    def command(self, setpoints: FloatArray) -> None:
+        """Send one velocity setpoint per vehicle now; each takes effect after the delay."""
+        self._pending.append((self.now_s + self.delay_s, np.array(setpoints, dtype=np.float64)))
+
+    def advance(self, duration_s: float) -> FloatArray:
+        """Fly for duration_s; returns the (S, N, 2) positions at every physics step."""
+        steps = max(1, round(duration_s / self.physics_dt))
+        trace = np.empty((steps, len(self.state), 2))
+        for k in range(steps):
+            while self._pending and self._pending[0][0] <= self.now_s + 1e-9:
+                self._receive(self._pending.popleft()[1])
+            self._apply_stream()
+            self.state = dynamics.step(self.state, self.commands, self.model, self.physics_dt)
+            self.now_s += self.physics_dt
+            trace[k] = self.state.horizontal[:, :2]
+        return trace
+
+    def _receive(self, setpoints: FloatArray) -> None:
+        gap = self.now_s - self._received_s
+        for i, (ve, vn) in enumerate(setpoints):
+            period = float(gap[i]) if 0.0 < gap[i] <= 1.0 else 0.0
+            before = (float(self._setpoints[i, 0]), float(self._setpoints[i, 1]))
+            self._course_rate[i] = dynamics.stream_course_rate(
+                before, (float(ve), float(vn)), period, self.limits.turn_rate_max_rps
+            )
+            self._period_s[i] = period
+        self._setpoints = setpoints
+        self._received_s[:] = self.now_s
+
+    def _apply_stream(self) -> None:
+        cmd = self.commands
+        for i in range(len(self.state)):
+            ve, vn, ff = dynamics.turned_setpoint(
+                float(self._setpoints[i, 0]),
+                float(self._setpoints[i, 1]),
+                float(self._course_rate[i]),
+                self.now_s - float(self._received_s[i]),
+                float(self._period_s[i]),
+            )
+            cmd.vel_east[i], cmd.vel_north[i], cmd.course_rate_ff[i] = ve, vn, ff
