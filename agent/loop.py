@@ -163,6 +163,16 @@ class Guidance:
         return Decision(ve, vn, rate, arrived, result, neighbours)
 
 
+def tick_phase_ms(agent_id: int, period_ms: int) -> int:
+    """Offset of this agent's ticks within the period, spread by the golden ratio over ids.
+
+    Vehicles of a real swarm never tick in step. Here they share one SITL clock, and agents
+    started together would all wake on the same telemetry sample and queue for the same cores;
+    spread out, each tick finds the CPU free. The peer table extrapolates every state to the
+    tick's time, so the guidance does not depend on the phases."""
+    return int(((agent_id * 0.6180339887498949) % 1.0) * period_ms)
+
+
 # --- the process shell -------------------------------------------------------------------------
 
 
@@ -424,7 +434,8 @@ class Agent:
                 next_tick_ms = None
             now_ms = fix.time_boot_ms
             if next_tick_ms is None or now_ms < next_tick_ms - 10 * period_ms:
-                next_tick_ms = now_ms  # first tick, or the vehicle rebooted
+                # first tick, or the vehicle rebooted
+                next_tick_ms = now_ms + tick_phase_ms(cfg.agent_id, period_ms)
             if now_ms < next_tick_ms:
                 continue
             behind = (now_ms - next_tick_ms) // period_ms

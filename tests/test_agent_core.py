@@ -3,6 +3,7 @@ the guidance step, the mission on the wire and the command line."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 
@@ -12,7 +13,7 @@ import pytest
 from agent import frames, wire
 from agent.cli import CliError, build_parser, config_from_args, main
 from agent.guidance.setpoint import SetpointShaper
-from agent.loop import Guidance, MissionSpec
+from agent.loop import Guidance, MissionSpec, tick_phase_ms
 from agent.mavlink_link import (
     VELOCITY_YAW_RATE_MASK,
     Autopilot,
@@ -207,3 +208,10 @@ def test_shaper_with_lag_integrates_on_its_own_setpoints_and_rebases_on_drift() 
     assert base == pytest.approx([0.0, -3.0]) and shaper.rebases == 1
     shaper.reset()
     assert shaper.base(np.array([1.0, 1.0])) == pytest.approx([1.0, 1.0])
+
+
+def test_tick_phases_spread_over_the_period() -> None:
+    phases = sorted(tick_phase_ms(k, 200) for k in range(1, 11))
+    assert all(0 <= p < 200 for p in phases)
+    assert len(set(phases)) == 10
+    assert max(b - a for a, b in itertools.pairwise(phases)) < 50  # no big gap

@@ -15,8 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from agent.guidance.geometry import segment_circle_distance
@@ -64,11 +62,15 @@ def _adjacent(arcs: IntArray, i: int) -> IntArray:
 
 def _pairs(a: IntArray, b: IntArray) -> IntArray:
     """Sorted, de-duplicated index pairs from two equal-length index arrays (self-pairs dropped)."""
-    pairs = np.column_stack((np.minimum(a, b), np.maximum(a, b))).astype(np.int64)
-    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-    if pairs.size == 0:
+    low = np.minimum(a, b).astype(np.int64)
+    high = np.maximum(a, b).astype(np.int64)
+    keep = low != high
+    if not keep.any():
         return np.empty((0, 2), dtype=np.int64)
-    return np.unique(pairs, axis=0)
+    # One integer key per pair: a 1-D unique is several times faster than unique(axis=0).
+    width = int(high.max()) + 1
+    keys = np.unique(low[keep] * width + high[keep])
+    return np.column_stack((keys // width, keys % width))
 
 
 def _arcs_of_distinct(points: FloatArray) -> IntArray:
@@ -99,6 +101,8 @@ def delaunay_arcs(positions: FloatArray) -> IntArray:
         return np.empty((0, 2), dtype=np.int64)
     # Points closer than the tolerance (chained) form one group, triangulated once.
     close = np.array(sorted(cKDTree(positions).query_pairs(COINCIDENT_TOLERANCE_M)), dtype=np.int64)
+    if close.size == 0:  # the usual case: every point distinct
+        return _arcs_of_distinct(positions)
     group_of = subswarms(positions.shape[0], close.reshape(-1, 2))
     members = [np.flatnonzero(group_of == g) for g in range(int(group_of.max()) + 1)]
     distinct_arcs = _arcs_of_distinct(positions[[group[0] for group in members]])
@@ -132,15 +136,25 @@ def line_of_sight(positions: FloatArray, arcs: IntArray, obstacles: FloatArray) 
 
 def subswarms(n: int, arcs: IntArray) -> IntArray:
     """Connected-component labels of n nodes joined by arcs, numbered in order of first node."""
-    if n == 0:
-        return np.zeros(0, dtype=np.int64)
-    graph = coo_matrix((np.ones(arcs.shape[0]), (arcs[:, 0], arcs[:, 1])), shape=(n, n)).tocsr()
-    _, labels = connected_components(graph, directed=False)
-    # Renumber so labels follow the vehicles' order: stable colours in recordings.
-    _, first = np.unique(labels, return_index=True)
-    rank = np.empty_like(first)
-    rank[np.argsort(first)] = np.arange(first.size)
-    return np.asarray(rank[labels], dtype=np.int64)
+    # Union-find: for swarm-sized graphs far cheaper than building a sparse matrix.
+    parent = list(range(n))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a, b in arcs.tolist():
+        ra, rb = root(a), root(b)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    # Numbered in order of each component's first vehicle: stable colours in recordings.
+    labels = np.empty(n, dtype=np.int64)
+    number: dict[int, int] = {}
+    for i in range(n):
+        labels[i] = number.setdefault(root(i), len(number))
+    return labels
 
 
 def swarm_topology(positions: FloatArray, obstacles: FloatArray) -> Topology:
