@@ -13,6 +13,7 @@ vehicle time stops exactly when telemetry does.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import logging
 import math
 import threading
@@ -417,6 +418,11 @@ class Agent:
         self.guidance = Guidance(cfg.agent_id, spec)
         period_ms = round(self.spec.params.sample_period_s * 1000)
         next_tick_ms: int | None = None
+        # Everything alive now (modules, sessions, the MPC) lives as long as the process: take
+        # it out of the collector's reach, or a full collection (~13 ms over the ~65k objects
+        # numpy, scipy and zenoh bring) would now and then land inside a tick.
+        gc.collect()
+        gc.freeze()
         self.status = "guiding"
         while not self.stop.is_set():
             link.poll(0.05)
