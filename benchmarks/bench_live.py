@@ -88,7 +88,7 @@ def main() -> None:
             tick_p99_s = row["agent_tick_ms"]["p99"] * 1e-3
             print(
                 line("live", row) + f"  exit {row['exit']}  wall {row['wall']:.0f} s"
-                f"  tick p99 {row['tick_ms']['p99']:.1f} ms", flush=True,
+                f"  tick p99 {row['agent_tick_ms']['p99']:.1f} ms", flush=True,
             )  # fmt: skip
             ideal = simulate(scenario, seed).summary
             print(line("sim, ideal vehicle", ideal), flush=True)
