@@ -19,11 +19,10 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from gcs.scenario import Scenario, load_scenario
+from gcs.scenario import load_scenario, on_sitl_vehicle
 from gcs.sim import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,15 +46,6 @@ def live(scenario_path: Path, seed: int, speedup: float) -> dict[str, Any]:
         row["exit"] = proc.returncode
         row["wall"] = time.monotonic() - started
         return row
-
-
-def on_sitl_vehicle(scenario: Scenario, speedup: float, tick_latency_s: float) -> Scenario:
-    """The scenario as the live run flies it: SITL vehicle, lag model, the live chain's delay."""
-    return replace(
-        scenario,
-        params=replace(scenario.params, velocity_lag_s=AGENT_VELOCITY_LAG_S),
-        sim=replace(scenario.sim, vehicle="sitl", actuation_delay_s=speedup * tick_latency_s),
-    )
 
 
 def line(label: str, row: dict[str, Any]) -> str:
@@ -92,7 +82,8 @@ def main() -> None:
             )  # fmt: skip
             ideal = simulate(scenario, seed).summary
             print(line("sim, ideal vehicle", ideal), flush=True)
-            sitl = simulate(on_sitl_vehicle(scenario, speedup, tick_p99_s), seed).summary
+            flown = on_sitl_vehicle(scenario, AGENT_VELOCITY_LAG_S, speedup * tick_p99_s)
+            sitl = simulate(flown, seed).summary
             print(line("sim, SITL vehicle", sitl), flush=True)
             safe = row["collisions_uav"] == 0 and row["collisions_obstacle"] == 0
             agree = row["arrived"] == ideal["arrived"] and safe == (

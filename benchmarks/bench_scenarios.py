@@ -1,10 +1,13 @@
 """Every shipped scenario over 10 seeds in the in-process simulator, against issue 2's bars.
 
     python benchmarks/bench_scenarios.py [--seeds 10] [--jobs 2] [--out runs/bench]
+                                         [--sitl-vehicle LAG DELAY]
 
 Bars: 0 UAV and 0 obstacle collisions, every run arrives, d_mean_final_m within 10 % of d_bar,
 and s2_n10 at least 20 times faster than real time (measured on a run of its own, since
 parallel runs share the cores). Writes the per-run summaries to OUT/scenarios.json.
+With --sitl-vehicle every run flies the built-in SITL's vehicle instead of the ideal one, the MPC
+modelling a velocity lag LAG s, each setpoint acting DELAY s late (a live run's conditions).
 """
 
 from __future__ import annotations
@@ -15,13 +18,16 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from gcs.scenario import load_scenario, shipped_scenarios
+from gcs.scenario import load_scenario, on_sitl_vehicle, shipped_scenarios
 from gcs.sim import simulate
 
 
-def fly(job: tuple[Path, int]) -> dict[str, Any]:
-    path, seed = job
-    return simulate(load_scenario(path), seed).summary
+def fly(job: tuple[Path, int, tuple[float, float] | None]) -> dict[str, Any]:
+    path, seed, sitl_vehicle = job
+    scenario = load_scenario(path)
+    if sitl_vehicle is not None:
+        scenario = on_sitl_vehicle(scenario, *sitl_vehicle)
+    return simulate(scenario, seed).summary
 
 
 def main() -> None:
@@ -29,8 +35,10 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", default="runs/bench")
+    parser.add_argument("--sitl-vehicle", type=float, nargs=2, metavar=("LAG", "DELAY"))
     args = parser.parse_args()
-    jobs = [(path, seed) for path in shipped_scenarios() for seed in range(args.seeds)]
+    sitl = tuple(args.sitl_vehicle) if args.sitl_vehicle else None
+    jobs = [(path, seed, sitl) for path in shipped_scenarios() for seed in range(args.seeds)]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         runs = list(pool.map(fly, jobs))
     print(

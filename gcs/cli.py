@@ -146,6 +146,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.solver:
         overrides["solver"] = args.solver
     scenario = with_overrides(load_scenario(Path(args.scenario)), overrides)
+    if args.vehicle is not None or args.actuation_delay is not None:
+        sim = dataclasses.replace(
+            scenario.sim,
+            vehicle=args.vehicle or scenario.sim.vehicle,
+            actuation_delay_s=(
+                scenario.sim.actuation_delay_s
+                if args.actuation_delay is None
+                else args.actuation_delay
+            ),
+        )
+        scenario = dataclasses.replace(scenario, sim=sim)
     if args.runs < 1:
         raise ConfigError("--runs must be at least 1")
     out_dir: Path = Path(args.out)
@@ -297,6 +308,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--solver", choices=["osqp", "daqp", "daqp-miqp"], help="override the QP solver"
     )
     sim.add_argument("--no-record", action="store_true", help="skip the rerun recordings")
+    sim.add_argument(
+        "--vehicle", choices=["ideal", "sitl"], default=None,
+        help="ideal: eq. 1 flies the guidance inputs (the paper, default); sitl: the built-in "
+        "SITL's closed loop follows velocity setpoints, as in a live run (add --set "
+        "velocity_lag_s=0.5 for the lag model swarm-agent flies with)",
+    )  # fmt: skip
+    sim.add_argument(
+        "--actuation-delay", type=float, default=None, metavar="S",
+        help="with --vehicle sitl: seconds from a state measured to its setpoint acting (a "
+        "live run's tick latency times its speed-up)",
+    )  # fmt: skip
     sim.add_argument(
         "--set",
         action="append",

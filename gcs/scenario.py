@@ -341,6 +341,20 @@ def load_scenario(path: Path, defaults_path: Path | None = None) -> Scenario:
         raise ConfigError(f"{where}: {err}") from None
 
 
+def on_sitl_vehicle(
+    scenario: Scenario, velocity_lag_s: float, actuation_delay_s: float = 0.0
+) -> Scenario:
+    """The scenario as a live run flies it: the built-in SITL's vehicle, the MPC's velocity-lag
+    model, and the live chain's actuation delay (tick latency times the speed-up)."""
+    return dataclasses.replace(
+        scenario,
+        params=dataclasses.replace(scenario.params, velocity_lag_s=velocity_lag_s),
+        sim=dataclasses.replace(
+            scenario.sim, vehicle="sitl", actuation_delay_s=actuation_delay_s
+        ),
+    )
+
+
 def initial_states(scenario: Scenario, seed: int) -> FloatArray:
     """(n, 4) initial fleet states (x, y, V, psi), columns as in `sitl.model`.
 

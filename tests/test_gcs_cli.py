@@ -114,6 +114,19 @@ def test_parameter_override_reaches_the_run(scenario_file: Path, tmp_path: Path)
     assert json.loads((out / "summary.json").read_text())["runs"][0]["solver"] == "osqp"
 
 
+def test_sitl_vehicle_option_reaches_the_run(scenario_file: Path, tmp_path: Path) -> None:
+    """The same scenario and seed on the SITL's lagging vehicle flies differently, safely."""
+    rows = {}
+    for name, extra in (("ideal", []), ("sitl", ["--vehicle", "sitl", "--actuation-delay",
+                        "0.1", "--set", "velocity_lag_s=0.5"])):  # fmt: skip
+        out = tmp_path / name
+        assert main(["sim", str(scenario_file), "--no-record", "--out", str(out), *extra]) == 0
+        rows[name] = json.loads((out / "summary.json").read_text())["runs"][0]
+    separation = rows["ideal"]["min_separation_m"]
+    assert rows["sitl"]["min_separation_m"] != pytest.approx(separation, abs=1e-3)
+    assert rows["sitl"]["collisions_uav"] == 0 and rows["sitl"]["collisions_obstacle"] == 0
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
@@ -121,6 +134,7 @@ def test_parameter_override_reaches_the_run(scenario_file: Path, tmp_path: Path)
         (["sim", "{scenario}", "--set", "k_target=-1"], "k_target"),
         (["sim", "{scenario}", "--set", "no_such_key=1"], "no_such_key"),
         (["sim", "{scenario}", "--runs", "0"], "--runs"),
+        (["sim", "{scenario}", "--vehicle", "sitl", "--actuation-delay", "-1"], "actuation_delay"),
         (["figures", "{tmp}/nothing"], "not a directory"),
     ],
 )
