@@ -31,6 +31,7 @@ from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass
 from agent.guidance.setpoint import SetpointShaper
 from agent.guidance.tick import Mission, TickResult, agent_tick
 from agent.mavlink_link import (
+    Autopilot,
     FlightMode,
     LinkError,
     MavlinkLink,
@@ -349,9 +350,11 @@ class Agent:
             raise LinkError(f"mission altitude is {climb_to:.1f} m above home; refusing")
         hb = link.heartbeat
         airborne = hb is not None and hb.armed and fix.relative_alt_m > 0.5 * climb_to
-        px4 = link.autopilot.value == "px4"
-        if not px4:
-            link.set_mode(FlightMode.GUIDED, left(), idle)
+        px4 = link.autopilot is Autopilot.PX4
+        # ArduPilot takes off and flies in GUIDED. PX4 takes off in AUTO.TAKEOFF (then holds),
+        # and refuses OFFBOARD until setpoints stream, so it starts in Hold and enters OFFBOARD
+        # at altitude. Either first mode is retried while the EKF is not ready.
+        link.set_mode(FlightMode.HOLD if px4 else FlightMode.GUIDED, left(), idle)
         if not airborne:
             link.arm(left(), idle)
             link.takeoff(climb_to, left(), idle)
@@ -360,22 +363,15 @@ class Agent:
                 left(), "takeoff altitude", idle,
             )  # fmt: skip
         if px4:
-            # PX4 refuses OFFBOARD unless setpoints already stream (> 2 Hz); stream a hover.
-            def streaming_idle() -> None:
-                link.send_velocity(0.0, 0.0, 0.0)
-                idle()
-
-            started = self.clock()
-            link.wait(lambda: self.clock() - started >= 1.0, 5.0, "setpoint stream", streaming_idle)
-            link.set_mode(FlightMode.GUIDED, left(), streaming_idle)
+            link.enter_guided(left(), idle)
         self.status = "ready"
         log.info(
             "agent %d: ready at %.1f m", cfg.agent_id, link.fix.relative_alt_m if link.fix else 0
         )
 
     def wait_for_go(self) -> bool:
-        """Hold at altitude until go (True) or abort (False, after the abort action). The
-        vehicle holds by itself in guided mode while no setpoint comes."""
+        """Hold at altitude until go (True) or abort (False, after the abort action), in guided
+        mode: ArduPilot holds by itself there, PX4 on the hover setpoints `keep_guided` sends."""
         log.info("agent %d: ready; waiting for go", self.config.agent_id)
         while True:
             for command in self.bus.take_commands():
@@ -385,6 +381,7 @@ class Agent:
                     self._abort()
                     return False
             self.link.poll(0.05)
+            self.link.keep_guided()
             self._idle()
 
     def hold_until_stopped(self) -> None:
@@ -515,6 +512,12 @@ class Agent:
             predicted=predicted,
             missed_deadlines=self.stats.missed_deadlines,
             rejected=self.bus.rejected(),
+            command=_finite_pair(result.u_speed, result.u_heading, wire.MAX_INPUT)
+            if result is not None
+            else (0.0, 0.0),
+            setpoint=_finite_pair(decision.v_east, decision.v_north, wire.MAX_SPEED_MPS)
+            if decision is not None and not decision.arrived
+            else (0.0, 0.0),
         )
         try:
             self.bus.publish_diag(diag)
@@ -550,6 +553,15 @@ class Agent:
             return 1
         finally:
             self.shutdown()
+
+
+def _finite_pair(a: float, b: float, bound: float) -> tuple[float, float]:
+    """(a, b) clipped to +-bound, non-finite values as 0: a diag must always encode."""
+
+    def clean(v: float) -> float:
+        return min(max(float(v), -bound), bound) if math.isfinite(v) else 0.0
+
+    return clean(a), clean(b)
 
 
 def _default_link(config: AgentConfig) -> MavlinkLink:

@@ -25,7 +25,7 @@ from agent import frames, wire
 from agent.bus import Bus, BusSettings
 from gcs.launch import GCS_SLOT, SwarmLauncher, free_port
 from gcs.metrics import obstacle_clearances
-from gcs.scenario import Scenario
+from gcs.scenario import Scenario, initial_states
 from sitl.process import FleetProcess
 from sitl.testing import UdpClient
 
@@ -52,6 +52,30 @@ class Watch:
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
+class _Launcher(SwarmLauncher):
+    """A SwarmLauncher whose fleet gets extra sitl-fleet arguments (e.g. --autopilot px4).
+
+    Its start_fleet repeats SwarmLauncher's argument list; a `fleet_args` of SwarmLauncher
+    itself (gcs/launch.py) would make this class unnecessary."""
+
+    def __init__(self, *args: Any, fleet_args: tuple[str, ...], **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.fleet_args = fleet_args
+
+    def start_fleet(self) -> None:
+        if not self.fleet_args:
+            super().start_fleet()
+            return
+        positions = self.workdir / "positions.txt"
+        starts = initial_states(self.scenario, self.seed)[:, :2]
+        positions.write_text("".join(f"{e},{n}\n" for e, n in starts))
+        o = self.origin
+        args = ["--n", str(self.n), "--base-port", "0", "--speedup", str(self.speedup),
+                "--ready-after", str(self.ready_after_s), "--positions", str(positions),
+                "--home", f"{o.lat_deg},{o.lon_deg},{o.alt_m}", *self.fleet_args]  # fmt: skip
+        self._fleet = self._stack.enter_context(FleetProcess(args, new_session=True))
+
+
 class SwarmRun:
     """sitl-fleet + one agent per vehicle (`gcs.launch.SwarmLauncher`) + an observer on the bus;
     a context manager."""
@@ -66,15 +90,17 @@ class SwarmRun:
         seed: int = 1,
         agent_args: tuple[str, ...] = (),
         mission_file: bool = True,
+        fleet_args: tuple[str, ...] = (),
     ) -> None:
+        """fleet_args: extra sitl-fleet arguments, e.g. ("--autopilot", "px4")."""
         self.workdir, self.swarm, self.scenario = workdir, swarm, scenario
         self.scenario_path, self.speedup, self.seed = scenario_path, speedup, seed
         self.agent_args = agent_args
         self.mission_file = mission_file
         """False: agents start without --mission and wait for it on the bus."""
         self.n = scenario.swarm.n
-        self.launcher = SwarmLauncher(
-            workdir, swarm, scenario, speedup, seed,
+        self.launcher = _Launcher(
+            workdir, swarm, scenario, speedup, seed, fleet_args=fleet_args,
             mission_path=scenario_path if mission_file else None, agent_args=agent_args,
         )  # fmt: skip
         self.origin = self.launcher.origin
@@ -232,9 +258,9 @@ def flood(
         elif choice == 1:
             payload = wire.encode_state(real).replace(b'"x":', b'"x":NaN,"q":', 1)
         elif choice == 2:
-            payload = b'{"v":1,"kind":"state","id":"one"}'
+            payload = b'{"v":2,"kind":"state","id":"one"}'
         elif choice == 3:
-            payload = wire.encode_state(real).replace(b'"v":1', b'"v":7')
+            payload = wire.encode_state(real).replace(b'"v":2', b'"v":7')
         elif choice == 4:  # a replay of a real, already delivered state
             payload = wire.encode_state(real)
         elif choice == 5:  # forged far-ahead sequence number and position

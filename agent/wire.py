@@ -22,7 +22,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final, Literal, get_args
 
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2
+"""2: diag carries the command (u_V, u_psi) and the velocity setpoint."""
 MAX_PAYLOAD_BYTES: Final = 64 * 1024
 """Larger payloads are refused before parsing, so a flood of huge blobs costs little."""
 
@@ -31,6 +32,8 @@ MAX_AGENT_ID: Final = 250
 MAX_ABS_COORD_M: Final = 1.0e6
 """Mission-frame coordinates beyond 1000 km are refused as absurd."""
 MAX_SPEED_MPS: Final = 200.0
+MAX_INPUT: Final = 1.0e3
+"""Bound on a guidance input (u_V m/s^2, u_psi rad/s) accepted in a diag."""
 MAX_ALT_M: Final = 1.0e5
 MAX_SEQ: Final = 2**63 - 1
 MAX_TIME_BOOT_MS: Final = 2**32 - 1
@@ -146,6 +149,10 @@ class DiagMessage:
     missed_deadlines: int
     rejected: Mapping[str, int] = field(default_factory=dict)
     """Bus payloads refused so far, by reason."""
+    command: tuple[float, float] = (0.0, 0.0)
+    """The guidance inputs (u_V, u_psi) of the tick (eq. 22); zeros when none was computed."""
+    setpoint: tuple[float, float] = (0.0, 0.0)
+    """The velocity setpoint sent (east, north, m/s); zeros when none was sent."""
 
 
 @dataclass(frozen=True)
@@ -203,6 +210,7 @@ def encode_diag(m: DiagMessage) -> bytes:
             "slack": m.slack_used, "fallback": m.fallback, "active": m.active_constraints,
             "neighbours": list(m.visible_neighbours), "predicted": [list(p) for p in m.predicted],
             "missed": m.missed_deadlines, "rejected": dict(m.rejected),
+            "u": list(m.command), "sp": list(m.setpoint),
         },
     )  # fmt: skip
 
@@ -353,9 +361,11 @@ def decode_diag(payload: bytes | bytearray | memoryview) -> DiagMessage:
         _load(payload, "diag"),
         {
             "id", "seq", "t", "status", "tick_ms", "solver_ms", "solver_status", "slack",
-            "fallback", "active", "neighbours", "predicted", "missed", "rejected",
+            "fallback", "active", "neighbours", "predicted", "missed", "rejected", "u", "sp",
         },
     )  # fmt: skip
+    u_speed, u_heading = _point(f.get("u"), "u", 2, MAX_INPUT)
+    v_east, v_north = _point(f.get("sp"), "sp", 2, MAX_SPEED_MPS)
     rejected = f.get("rejected")
     if not isinstance(rejected, dict) or len(rejected) > 64:
         raise WireError("malformed", "'rejected' must be an object of counters")
@@ -380,6 +390,8 @@ def decode_diag(payload: bytes | bytearray | memoryview) -> DiagMessage:
         ),
         missed_deadlines=f.integer("missed", 0, MAX_SEQ),
         rejected=counts,
+        command=(u_speed, u_heading),
+        setpoint=(v_east, v_north),
     )
 
 

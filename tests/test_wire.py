@@ -50,9 +50,12 @@ def test_diag_mission_command_round_trip() -> None:
         id=1, seq=9, time_boot_ms=5, status="guiding", tick_ms=1.5, solver_ms=0.4,
         solver_status="solved", slack_used=True, fallback=False, active_constraints=2,
         visible_neighbours=(2, 3), predicted=((1.0, 2.0), (3.0, 4.5)), missed_deadlines=0,
-        rejected={"replay": 3},
+        rejected={"replay": 3}, command=(0.5, -0.25), setpoint=(4.0, 1.5),
     )  # fmt: skip
     assert wire.decode_diag(wire.encode_diag(diag)) == diag
+    wild = wire.encode_diag(diag).replace(b'"u":[0.5,-0.25]', b'"u":[5e9,0]')
+    with pytest.raises(wire.WireError, match="out_of_range"):
+        wire.decode_diag(wild)
     mission = wire.MissionMessage(
         mission_id="s1_n3", target=(500.0, 900.0), obstacles=((480.0, 350.0, 40.0),),
         arrival_radius_m=30.0, origin=(40.85, 14.27, 0.0), altitude_m=20.0,
@@ -80,8 +83,8 @@ def test_encoder_refuses_nan_at_the_sender() -> None:
         (b"[" * 20_000 + b"]" * 20_000, "malformed"),
         (b'{"kind": "state"}', "malformed"),
         (b'{"v": "1", "kind": "state"}', "malformed"),
-        (b'{"v": 2, "kind": "state"}', "version"),
-        (b'{"v": 1, "kind": "diag"}', "wrong_kind"),
+        (b'{"v": 99, "kind": "state"}', "version"),
+        (b'{"v": 2, "kind": "diag"}', "wrong_kind"),
     ],
 )
 def test_state_refuses_garbage(payload: bytes, reason: str) -> None:
@@ -173,9 +176,9 @@ def test_mission_and_command_refusals() -> None:
         with pytest.raises(wire.WireError):
             wire.decode_mission(_raw(bad))
     with pytest.raises(wire.WireError):
-        wire.decode_command(b'{"v":1,"kind":"command","action":"selfdestruct","target":0}')
+        wire.decode_command(b'{"v":2,"kind":"command","action":"selfdestruct","target":0}')
     with pytest.raises(wire.WireError):
-        wire.decode_command(b'{"v":1,"kind":"command","action":"abort","target":999}')
+        wire.decode_command(b'{"v":2,"kind":"command","action":"abort","target":999}')
 
 
 def test_keys() -> None:
