@@ -7,18 +7,18 @@ and their agents' bus traffic at speed-up 1, and at what CPU? (issue 5)
   emulates their bus traffic: per agent id a StateMessage and a DiagMessage (10 predicted points)
   at 5 Hz, the ids spread over the period, seq increasing by one, over Zenoh on explicit
   loopback tcp endpoints (multicast scouting off).
-- This process does the GCS's flight-loop work as `swarm-gcs run` does: `gcs.live`'s
-  MavlinkWatch over the 50 UDP links, a Bus session and a diag subscriber feeding DiagLog,
-  `_Run.pump`, metrics on every position update, topology + metrics + frame per tick
-  (`_Run.frame`) and a RunRecorder writing a real .rrd (batch_frames=5, as `run_live`).
+- This process runs the GCS's own flight loop, `gcs.live.flight_step` (poll, contact checks,
+  topology + metrics + frame per tick, recording), on a `LiveRun` built as `swarm-gcs run`
+  builds it: `MavlinkWatch` over the 50 UDP links, a Bus session, `subscribe_diags` feeding a
+  DiagLog, and `live_recorder` writing a real .rrd. Only the agents are stand-ins.
 
 Drops are counted from sequence numbers: the MAVLink header seq per link (0..255, wrapping; only
 this GCS talks to the vehicles, so a gap is a message lost on the way to it) and the state and
 diag seq per agent id. GLOBAL_POSITION_INT received against what the vehicle's own clock says it
 sent is shown too (a shortfall there without seq gaps is the fleet lagging, not the GCS). The
 loop's lag: ticks skipped (a poll that spans several tick periods of vehicle time yields one
-frame) and the longest loop iteration. The bar: no message missing by seq, no tick skipped, GCS
-CPU under 50 % of one core.
+frame) and the longest loop iteration; the recorder's own thread, and frames it dropped being
+behind. The bar: no message missing by seq, no tick skipped, GCS CPU under 50 % of one core.
 
 --agent-rates asks every vehicle for position and attitude at 20 Hz, as each swarm-agent does in
 `swarm-gcs run`; this SITL's rates are per vehicle, so there the GCS gets 20 Hz too.
@@ -44,9 +44,10 @@ import threading
 import time
 import uuid
 from collections import Counter
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -55,13 +56,20 @@ from agent import frames, wire
 from agent.bus import Bus, BusSettings, zenoh_config
 from agent.mavlink_link import STREAMED
 from agent.testing import free_port, read_rss_mb
-from gcs.launch import SwarmLauncher
-from gcs.live import GCS_BUS_ID, DiagLog, MavlinkWatch, Vehicle, _Run
+from gcs.live import (
+    GCS_BUS_ID,
+    DiagLog,
+    LiveRun,
+    MavlinkWatch,
+    flight_step,
+    live_recorder,
+    packet_header,
+    subscribe_diags,
+)
 from gcs.metrics import RunMetrics
-from gcs.recorder import RunRecorder
 from gcs.scenario import Scenario, initial_states, load_scenario
 from gcs.sim import mission_geometry
-from sitl.mav import Message, dialect
+from sitl.mav import dialect
 from sitl.process import FleetProcess
 from sitl.telemetry import DEFAULT_RATES_HZ
 from sitl.testing import UdpClient
@@ -77,9 +85,9 @@ CPU_BAR = 0.5
 SETUP_TIMEOUT_S = 60.0
 
 
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process, from /proc (Linux)."""
-    with open(f"/proc/{pid}/stat") as f:
+def cpu_seconds(pid: int, tid: int | None = None) -> float:
+    """User + system CPU time of a process (or of its thread `tid`), from /proc (Linux)."""
+    with open(f"/proc/{pid}/stat" if tid is None else f"/proc/{pid}/task/{tid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / _TICKS
 
@@ -219,8 +227,8 @@ class SeqCounter:
 
 
 class CountingWatch(MavlinkWatch):
-    """gcs.live's MavlinkWatch, counting every message's header seq and the GLOBAL_POSITION_INT
-    received against the vehicle's own clock."""
+    """gcs.live's MavlinkWatch, counting every datagram's header seq (this SITL sends one
+    packet a datagram) and the GLOBAL_POSITION_INT received against the vehicle's own clock."""
 
     def __init__(
         self, addresses: dict[int, tuple[str, int]], origin: frames.GeoPoint, gpi_hz: float
@@ -231,13 +239,16 @@ class CountingWatch(MavlinkWatch):
         self.gpi: dict[int, tuple[int, int, int]] = {}
         """Per vehicle: first and last time_boot_ms, count."""
 
-    def _apply(self, v: Vehicle, k: int, msg: Message, now: float) -> bool:
-        self.seqs.add(k, int(msg.get_seq()))
-        if msg.get_type() == "GLOBAL_POSITION_INT":
-            boot_ms = int(msg.time_boot_ms)
+    def receive(self, k: int, data: bytes, now: float) -> bool:
+        header = packet_header(data)
+        if header is not None:
+            self.seqs.add(k, header.seq)
+        moved = super().receive(k, data, now)
+        if moved:  # a GLOBAL_POSITION_INT: the vehicle's time is its own
+            boot_ms = self.vehicles[k].time_boot_ms
             first, _, count = self.gpi.get(k, (boot_ms, boot_ms, 0))
             self.gpi[k] = (first, boot_ms, count + 1)
-        return super()._apply(v, k, msg, now)
+        return moved
 
     def reset_counts(self) -> None:
         self.seqs.reset()
@@ -266,18 +277,41 @@ class CountingBus(Bus):
         return out
 
 
-class _NoAgents:
-    """Stands in for the SwarmLauncher in `_Run`: the agents here are emulated, not processes."""
+@dataclass
+class CountingDiagLog(DiagLog):
+    """gcs.live's DiagLog, counting the seq of every diag the subscriber hands it."""
+
+    seqs: SeqCounter = field(default_factory=SeqCounter)
+
+    def add(self, diag: wire.DiagMessage, now: float) -> None:
+        self.seqs.add(diag.id, diag.seq)
+        super().add(diag, now)
+
+
+class NoAgents:
+    """The run's `AgentProcesses`: the agents here are emulated, not processes."""
 
     def __init__(self, swarm: str) -> None:
         self.swarm = swarm
-        self.agents: dict[int, subprocess.Popen[bytes]] = {}
+        self.agents: Mapping[int, subprocess.Popen[bytes]] = {}
+
+    def start_agents(self, target_systems: dict[int, int] | None = None) -> None:
+        pass
 
     def exited(self) -> list[int]:
         return []
 
 
 # --- the GCS's flight loop ----------------------------------------------------------------------
+
+
+PHASES: dict[str, str] = {
+    "pump": "run",
+    "observe_positions": "metrics",
+    "frame": "run",
+    "log_frame": "recorder",
+}
+"""The flight step's phases timed: method name -> which of the run's objects has it."""
 
 
 @dataclass
@@ -289,57 +323,45 @@ class LoopStats:
     """Wall time of each loop iteration (the pump's select wait included)."""
     iteration_cpu_ms: list[float] = field(default_factory=list)
     """Main-thread CPU of each iteration."""
-    phase_cpu_s: dict[str, float] = field(
-        default_factory=lambda: dict.fromkeys(
-            ("pump", "observe_positions", "frame", "log_frame"), 0.0
-        )
-    )
+    phase_cpu_s: dict[str, float] = field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
 
 
-def fly(run: _Run, until: float, stats: LoopStats) -> str | None:
-    """The flight loop of `swarm-gcs run` (gcs.live._fly after t = 0) until the wall time
-    `until`, timing its phases on the main thread's CPU clock; returns why it failed, or None."""
-    dt = run.scenario.params.sample_period_s
-    target = run.scenario.target_array
-    obstacles = run.scenario.obstacle_array
-    assert run.t0_ms is not None
+def time_phases(run: LiveRun, stats: Callable[[], LoopStats]) -> None:
+    """Wrap the phases of `flight_step` on this run's own objects, adding their main-thread
+    CPU to the current `stats()`: the loop timed is the GCS's own, not a copy of it."""
+    owners = {"run": run, "metrics": run.metrics, "recorder": run.recorder}
+    for name, owner in PHASES.items():
+        obj = owners[owner]
+        inner = getattr(obj, name)
+
+        def timed(*args: Any, _inner: Any = inner, _name: str = name, **kwargs: Any) -> Any:
+            c0 = time.thread_time()
+            try:
+                return _inner(*args, **kwargs)
+            finally:
+                stats().phase_cpu_s[_name] += time.thread_time() - c0
+
+        setattr(obj, name, timed)
+
+
+def fly(run: LiveRun, until: float, stats: LoopStats) -> str | None:
+    """`gcs.live.flight_step` until the wall time `until`, timing each iteration on the main
+    thread's CPU clock; returns why the run failed, or None."""
+    ticks0, skipped0 = run.ticks, run.skipped_ticks
     cpu = time.thread_time
+    why = None
     while time.monotonic() < until:
         wall0, c0 = time.perf_counter(), cpu()
-        moved = run.pump()
-        c1 = cpu()
-        positions = run.positions()
-        if positions is None:
-            return "a vehicle's position went missing"
-        if moved:
-            run.metrics.observe_positions(positions, obstacles)
-        c2 = cpu()
-        if (why := run.lost()) is not None:
-            return why
-        stats.phase_cpu_s["pump"] += c1 - c0
-        stats.phase_cpu_s["observe_positions"] += c2 - c1
-        tick = math.floor((run.vehicle_time_ms() - run.t0_ms) / 1000.0 / dt + 1e-9)
-        if tick >= run.ticks:
-            stats.skipped_ticks += tick - run.ticks
-            run.time_s = tick * dt
-            run.ticks = tick + 1
-            if not moved:
-                run.metrics.observe_positions(positions, obstacles)
-            c3 = cpu()
-            frame = run.frame(positions)
-            c4 = cpu()
-            run.recorder.log_frame(frame)
-            c5 = cpu()
-            # The flight loop's arrival test (far from the target here: it never ends the run).
-            np.linalg.norm(positions.mean(axis=0) - target)
-            stats.frames += 1
-            stats.phase_cpu_s["observe_positions"] += c3 - c2
-            stats.phase_cpu_s["frame"] += c4 - c3
-            stats.phase_cpu_s["log_frame"] += c5 - c4
+        outcome = flight_step(run)
         stats.iterations += 1
         stats.iteration_ms.append(1e3 * (time.perf_counter() - wall0))
         stats.iteration_cpu_ms.append(1e3 * (cpu() - c0))
-    return None
+        if outcome is not None:  # far from the target, and no time limit: only a lost vehicle
+            why = f"{outcome}: {run.reason}"
+            break
+    stats.skipped_ticks = run.skipped_ticks - skipped0
+    stats.frames = run.ticks - ticks0 - stats.skipped_ticks
+    return why
 
 
 def agent_rates(addresses: dict[int, tuple[str, int]]) -> None:
@@ -417,18 +439,9 @@ def run_bench(args: argparse.Namespace) -> int:
             BusSettings(listen=(gcs_endpoint,)), swarm, GCS_BUS_ID, time.monotonic, 3.0
         )
         stack.callback(bus.close)
-        diags = DiagLog()
-        diag_seqs = SeqCounter()
-
-        def on_diag(sample: Any) -> None:
-            # As run_live's: a malformed diag is dropped.
-            with contextlib.suppress(wire.WireError):
-                diag = wire.decode_diag(sample.payload.to_bytes())
-                diag_seqs.add(diag.id, diag.seq)
-                diags.add(diag, time.monotonic())
-
-        sub = bus.session.declare_subscriber(f"meshswarm/{swarm}/uav/*/diag", on_diag)
-        stack.callback(sub.undeclare)
+        diags = CountingDiagLog()
+        diag_seqs = diags.seqs
+        stack.callback(subscribe_diags(bus, swarm, diags).undeclare)
         gpi_hz = DEFAULT_RATES_HZ[dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT]
         if args.agent_rates:
             agent_rates(fleet.addresses)
@@ -436,14 +449,12 @@ def run_bench(args: argparse.Namespace) -> int:
         watch = CountingWatch(fleet.addresses, origin, gpi_hz)
         stack.callback(watch.close)
         recorder = stack.enter_context(
-            RunRecorder(
-                workdir / "run.rrd", name=f"{scenario.name}_bench", batch_frames=5, **recorder_args
-            )
+            live_recorder(workdir / "run.rrd", f"{scenario.name}_bench", **recorder_args)
         )
         recorder.log_mission(mission_geometry(scenario))
-        run = _Run(
+        run = LiveRun(
             scenario=scenario,
-            launcher=cast(SwarmLauncher, _NoAgents(swarm)),
+            launcher=NoAgents(swarm),
             bus=bus,
             watch=watch,
             diags=diags,
@@ -477,9 +488,9 @@ def run_bench(args: argparse.Namespace) -> int:
                 )
                 return 1
             run.pump()
-        run.t0_ms = run.vehicle_time_ms()
-        run.started_wall = time.monotonic()
+        run.start_clock()
         stats = LoopStats()
+        time_phases(run, lambda: stats)
         why = fly(run, time.monotonic() + args.warmup, stats)
 
         # The window: counters from zero, CPU clocks read at both ends.
@@ -490,6 +501,10 @@ def run_bench(args: argparse.Namespace) -> int:
         rejected0 = Counter(bus.rejected())
         pids = {"fleet": fleet.proc.pid, "publisher": publisher.pid}
         cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
+        recorder_tid = recorder.thread_id
+        assert recorder_tid is not None
+        recorder_cpu0 = cpu_seconds(os.getpid(), recorder_tid)
+        dropped0 = recorder.dropped_frames
         drops0 = udp_drops(os.getpid())
         vt0 = run.vehicle_time_ms()
         profiler = cProfile.Profile() if args.profile else None
@@ -503,6 +518,8 @@ def run_bench(args: argparse.Namespace) -> int:
         wall = time.monotonic() - wall0
         gcs_cpu, main_cpu = time.process_time() - proc0, time.thread_time() - thread0
         other_cpu = {name: cpu_seconds(pid) - cpu0[name] for name, pid in pids.items()}
+        recorder_cpu = cpu_seconds(os.getpid(), recorder_tid) - recorder_cpu0
+        recorder_dropped = recorder.dropped_frames - dropped0
         drops = udp_drops(os.getpid()) - drops0
         vehicle_s = (run.vehicle_time_ms() - vt0) / 1000.0
         rejected = Counter(bus.rejected())
@@ -530,14 +547,12 @@ def run_bench(args: argparse.Namespace) -> int:
     bad_rejects = {k: v for k, v in rejected.items() if v}
     it = np.asarray(stats.iteration_ms or [0.0])
     it_cpu = np.asarray(stats.iteration_cpu_ms or [0.0])
-    phases = ", ".join(
-        f"{name} {pct(stats.phase_cpu_s[name], wall):.1f} %"
-        for name in ("pump", "observe_positions", "frame", "log_frame")
-    )
+    phases = ", ".join(f"{name} {pct(stats.phase_cpu_s[name], wall):.1f} %" for name in PHASES)
     print(
         f"GCS CPU: {pct(gcs_cpu, wall):.1f} % of one core ({gcs_cpu:.2f} s CPU in {wall:.1f} s); "
-        f"loop thread {pct(main_cpu, wall):.1f} %, other threads (Zenoh, rerun) "
-        f"{pct(gcs_cpu - main_cpu, wall):.1f} %; RSS {rss_mb:.0f} MB"
+        f"loop thread {pct(main_cpu, wall):.1f} %, recorder thread {pct(recorder_cpu, wall):.1f} "
+        f"%, other threads (Zenoh, rerun) {pct(gcs_cpu - main_cpu - recorder_cpu, wall):.1f} %; "
+        f"RSS {rss_mb:.0f} MB"
     )
     print(f"GCS loop thread CPU by phase (% of one core): {phases}")
     print(
@@ -567,7 +582,10 @@ def run_bench(args: argparse.Namespace) -> int:
         f"iterations, wall p50 {np.percentile(it, 50):.2f} p99 {np.percentile(it, 99):.2f} "
         f"max {it.max():.1f} ms, CPU p99 {np.percentile(it_cpu, 99):.2f} max {it_cpu.max():.1f} ms"
     )
-    print(f"recording: {rrd_mb:.1f} MB .rrd, {recorder.errors} recorder errors")
+    print(
+        f"recording: {rrd_mb:.1f} MB .rrd, {recorder.errors} recorder errors, "
+        f"{recorder_dropped} frames dropped by the recorder being behind"
+    )
     print(f"machine: load average {load_average()} (after the run)")
     if profiler is not None:
         profiler.dump_stats(args.profile)
@@ -579,7 +597,7 @@ def run_bench(args: argparse.Namespace) -> int:
         print(f"FAILED: {failure}", file=sys.stderr)
     if failures:
         return 1
-    dropped = mav_missing + state_missing + diag_missing
+    dropped = mav_missing + state_missing + diag_missing + recorder_dropped
     met = dropped == 0 and stats.skipped_ticks == 0 and gcs_cpu / wall < CPU_BAR
     print(
         f"bar (no message dropped, no tick skipped, GCS CPU < {CPU_BAR * 100:.0f} % of one core): "

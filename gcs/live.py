@@ -23,21 +23,23 @@ from __future__ import annotations
 
 import contextlib
 import math
-import select
+import selectors
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
 import uuid
 from collections import Counter, deque
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any, Literal, TextIO
+from typing import Any, Literal, NamedTuple, Protocol, TextIO, cast
 
 import numpy as np
+import zenoh
 
 from agent import frames, wire
 from agent.bus import Bus, BusConfigError, BusSettings
@@ -45,10 +47,10 @@ from agent.guidance.saa import d_mean, swarm_topology
 from agent.loop import MissionSpec
 from agent.mavlink_link import Autopilot, FlightMode, autopilot_of, custom_mode
 from gcs.launch import GCS_SLOT, SwarmLauncher
-from gcs.metrics import RunMetrics, pairwise_distances
+from gcs.metrics import RunMetrics, pair_distances, pair_rows
 from gcs.recorder import RunRecorder, SinkFactory, default_blueprint
 from gcs.scenario import Scenario
-from gcs.sim import FloatArray, mission_geometry, run_summary
+from gcs.sim import PHYSICS_SUBSTEP_S, FloatArray, mission_geometry, run_summary
 from gcs.trace import SwarmFrame
 from sitl.mav import MavCodec, Message, dialect
 from sitl.vehicle import Mode as ArduCopterMode
@@ -81,6 +83,10 @@ POSITION_RATE_HZ = 5.0
 """Position rate asked of a vehicle that sends the GCS none (one a guidance tick)."""
 ABORT_CONFIRM_S = 5.0
 STATUS_EVERY_S = 1.0
+ALERT_CHECK_S = 0.1
+"""Wall seconds between checks for silent links and stale agents."""
+CONTACT_CHECK_MS = round(1000.0 * PHYSICS_SUBSTEP_S)
+"""Vehicle milliseconds between contact checks at most: the in-process simulator's step."""
 FRESH_DIAGS_MAX = 20_000
 """Diagnostics waiting for the recorder; beyond it the oldest go (nobody is taking them)."""
 
@@ -167,9 +173,43 @@ def mode_name(heartbeat: Message) -> str:
     return str(number)
 
 
+class PacketHeader(NamedTuple):
+    """The header fields of one MAVLink packet the watch reads without decoding it."""
+
+    msg_id: int
+    seq: int
+    system: int
+    size: int
+    """Bytes of the whole packet (header, payload, checksum, signature)."""
+
+
+def packet_header(data: bytes) -> PacketHeader | None:
+    """The header of the MAVLink (v1 or v2) packet at the start of `data`, or None if it does
+    not start with one. Nothing is checked beyond the framing: no checksum, no signature."""
+    if len(data) >= 8 and data[0] == 0xFE:  # v1: STX LEN SEQ SYS COMP MSGID payload CRC
+        return PacketHeader(data[5], data[2], data[3], data[1] + 8)
+    if len(data) >= 12 and data[0] == 0xFD:
+        # v2: STX LEN INCOMPAT COMPAT SEQ SYS COMP MSGID(3, little-endian) payload CRC [SIG]
+        signed = data[2] & 0x01
+        msg_id = data[7] | data[8] << 8 | data[9] << 16
+        return PacketHeader(msg_id, data[4], data[5], data[1] + 12 + (13 if signed else 0))
+    return None
+
+
+DECODED_MESSAGES = frozenset(
+    {dialect.MAVLINK_MSG_ID_HEARTBEAT, dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT}
+)
+"""What `MavlinkWatch` reads; any other message only says that the link is alive."""
+_POLL_BATCH = 64
+"""Datagrams read from one socket before the others get their turn."""
+
+
 class MavlinkWatch:
-    """One UDP socket per vehicle (system 255, component 190), read together with one select.
-    `bus_watched` vehicles have no socket: their agents' states fill them (`apply_state`)."""
+    """One UDP socket per vehicle (system 255, component 190), all registered once on one
+    selector. Only heartbeats and positions are decoded (`DECODED_MESSAGES`): a datagram of one
+    other packet counts as link activity from its header alone, which at 50 vehicles saves most
+    of the watch's CPU. `bus_watched` vehicles have no socket: their agents' states fill them
+    (`apply_state`)."""
 
     def __init__(
         self,
@@ -184,13 +224,19 @@ class MavlinkWatch:
         self.events: list[tuple[int, str]] = []
         """(id, text) of mode and arming changes since the last `take_events`."""
         self._links: dict[socket.socket, tuple[int, tuple[str, int], MavCodec]] = {}
+        self._codecs: dict[int, MavCodec] = {}
+        self._selector = selectors.DefaultSelector()
         for k, address in addresses.items():
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.bind(("127.0.0.1", 0))
-            self._links[sock] = (k, address, MavCodec(255, 190, None, time.time))
+            sock.setblocking(False)  # each ready socket is read until it is empty
+            self._codecs[k] = MavCodec(255, 190, None, time.time)
+            self._links[sock] = (k, address, self._codecs[k])
+            self._selector.register(sock, selectors.EVENT_READ, k)
         self._last_hello = -math.inf
 
     def close(self) -> None:
+        self._selector.close()
         for sock in self._links:
             sock.close()
 
@@ -221,22 +267,50 @@ class MavlinkWatch:
                     sock.sendto(codec.encode(msg), address)
 
     def poll(self, timeout_s: float, now: Callable[[], float]) -> bool:
-        """Read what arrives within timeout_s; True if any position changed."""
+        """Read what arrives within timeout_s (reading on while more comes, for at most about
+        timeout_s more); True if any position changed."""
         moved = False
         if not self._links:  # every vehicle watched through the bus: the poll's pace is all
             time.sleep(timeout_s)
             return False
-        ready, _, _ = select.select(list(self._links), [], [], timeout_s)
-        while ready:
-            for sock in ready:
-                k, _, codec = self._links[sock]
-                try:
-                    data = sock.recv(4096)
-                except OSError:  # ICMP port unreachable from an earlier hello
-                    continue
-                for msg in codec.decode(data).messages:
-                    moved |= self._apply(self.vehicles[k], k, msg, now())
-            ready, _, _ = select.select(list(self._links), [], [], 0.0)
+        events = self._selector.select(timeout_s)
+        # Keep the loop's pace under a flood: what is left waits in the kernel for the next poll.
+        deadline = time.monotonic() + timeout_s
+        while events:
+            t = now()
+            for key, _ in events:
+                sock = cast(socket.socket, key.fileobj)
+                k = key.data
+                for _ in range(_POLL_BATCH):
+                    try:
+                        data = sock.recv(4096)
+                    except BlockingIOError:
+                        break
+                    except OSError:  # ICMP port unreachable from an earlier hello
+                        continue
+                    moved |= self.receive(k, data, t)
+            if time.monotonic() > deadline:
+                break
+            events = self._selector.select(0.0)
+        return moved
+
+    def receive(self, k: int, data: bytes, now: float) -> bool:
+        """One datagram from vehicle k's link; True if it moved the vehicle. A datagram of
+        exactly one packet the watch does not read is not decoded (the built-in SITL sends one
+        packet a datagram); anything else is, in full."""
+        header = packet_header(data)
+        v = self.vehicles[k]
+        if (
+            header is not None
+            and header.size == len(data)
+            and header.msg_id not in DECODED_MESSAGES
+        ):
+            if v.system_id is not None and header.system == v.system_id:
+                v.heard_at = now  # as _apply: only the vehicle's own messages count
+            return False
+        moved = False
+        for msg in self._codecs[k].decode(data).messages:
+            moved |= self._apply(v, k, msg, now)
         return moved
 
     def _apply(self, v: Vehicle, k: int, msg: Message, now: float) -> bool:
@@ -325,12 +399,29 @@ class _StartError(Exception):
     """The fleet or the bus session could not be started."""
 
 
+class AgentProcesses(Protocol):
+    """What a run needs of whoever started its agents: `gcs.launch.SwarmLauncher`, or a
+    benchmark's stand-in for agents that are no processes."""
+
+    @property
+    def swarm(self) -> str: ...
+
+    @property
+    def agents(self) -> Mapping[int, subprocess.Popen[bytes]]: ...
+
+    def start_agents(self, target_systems: dict[int, int] | None = None) -> None: ...
+
+    def exited(self) -> list[int]:
+        """Agents that exited on their own."""
+        ...
+
+
 @dataclass
-class _Run:
+class LiveRun:
     """The loop's state, so the phases and the ending share it."""
 
     scenario: Scenario
-    launcher: SwarmLauncher
+    launcher: AgentProcesses
     bus: Bus
     watch: MavlinkWatch
     diags: DiagLog
@@ -341,6 +432,8 @@ class _Run:
     t0_ms: int | None = None
     time_s: float = 0.0
     ticks: int = 0
+    skipped_ticks: int = 0
+    """Ticks of the vehicles' clock that got no frame (a poll spanned several)."""
     arrived_at: float | None = None
     started_wall: float = 0.0
     reason: str = ""
@@ -351,8 +444,13 @@ class _Run:
     """Wall time each agent's state was last heard."""
     alerts: Alerts = field(default_factory=Alerts)
     last_frame: SwarmFrame | None = None
-    _close_pairs: set[tuple[int, int]] = field(default_factory=set)
-    """Row pairs (a < b) under the low-separation warning."""
+    _close_pairs: set[int] = field(default_factory=set)
+    """Pairs (their index in `pair_rows`) under the low-separation warning."""
+    _observed_ms: int | None = None
+    """Vehicle time of the last contact check (`observe`)."""
+    _unobserved: bool = False
+    """Whether a position changed since."""
+    _last_alerts: float = -math.inf
     _pending: list[tuple[int, str, int | None, str]] = field(default_factory=list)
     """Events before t = 0: (vehicle time ms, text, agent id, level), recorded at the go."""
     _last_print: float = -math.inf
@@ -376,9 +474,26 @@ class _Run:
         for k, text in self.watch.take_events():
             self.event(text, k)
         self._record_diags()
-        self._check_alerts(time.monotonic(), moved)
+        self._check_alerts(time.monotonic())
         self._print_status(now)
         return moved
+
+    def observe(self, positions: FloatArray, moved: bool, *, tick: bool = False) -> None:
+        """Contact checks (the metrics' separation and clearance, the low-separation warnings)
+        of the positions now, if any changed since the last check: at most every
+        CONTACT_CHECK_MS of vehicle time, as the in-process simulator checks at each physics
+        sub-step (50 vehicles' positions come much more often), and at a tick always, so what a
+        frame records the metrics have seen (t = 0 included)."""
+        self._unobserved |= moved
+        now_ms = self.vehicle_time_ms()
+        if self._observed_ms is not None:
+            if not self._unobserved:
+                return
+            if not tick and now_ms - self._observed_ms < CONTACT_CHECK_MS:
+                return
+        self._observed_ms, self._unobserved = now_ms, False
+        self.metrics.observe_positions(positions, self.scenario.obstacle_array)
+        self._check_separation(positions)
 
     def clock_s(self) -> float:
         """Run time now (vehicle seconds since the go); 0 before it."""
@@ -495,7 +610,11 @@ class _Run:
         self.event(text, agent_id, level="WARN" if change else "INFO")
         self.say(f"{'WARN' if change else 'ok  '} {self.stamp()} vehicle {agent_id}: {text}")
 
-    def _check_alerts(self, now: float, moved: bool) -> None:
+    def _check_alerts(self, now: float) -> None:
+        """Link and agent silence, every ALERT_CHECK_S (they are timed in whole seconds)."""
+        if now - self._last_alerts < ALERT_CHECK_S:
+            return
+        self._last_alerts = now
         with self.diags.lock:
             diag_heard = {k: heard for k, (_, heard) in self.diags.latest.items()}
         for k, v in self.watch.vehicles.items():
@@ -512,23 +631,22 @@ class _Run:
                 f"agent stale: no state or diagnostics for over {STALE_AGENT_S:g} s",
                 "agent heard again",
             )  # fmt: skip
-        if self.t0_ms is None or not moved or len(self.ids) < 2:
-            return  # before the go the vehicles may sit close on the ground
-        positions = self.positions()
-        if positions is None:
+
+    def _check_separation(self, positions: FloatArray) -> None:
+        """Pairs closer than LOW_SEPARATION collision distances, warned once (after the go:
+        before it the vehicles may sit close on the ground)."""
+        if len(self.ids) < 2:
             return
-        distance = pairwise_distances(positions)
+        distance = pair_distances(positions)
+        rows_i, rows_j = pair_rows(len(self.ids))
         limit = LOW_SEPARATION * 2.0 * self.metrics.aircraft_radius
-        upper = np.triu(np.ones_like(distance, dtype=bool), k=1)
-        close = {
-            (int(a), int(b)) for a, b in zip(*np.nonzero(upper & (distance < limit)), strict=True)
-        }
+        close = set(np.flatnonzero(distance < limit).tolist())
         still = {p for p in self._close_pairs if distance[p] < SEPARATION_CLEAR * limit}
         pairs = close | still
-        for a, b in sorted(pairs ^ self._close_pairs):  # only the pairs that changed
-            i, j, d = self.ids[a], self.ids[b], float(distance[a, b])
+        for p in sorted(pairs ^ self._close_pairs):  # only the pairs that changed
+            i, j, d = self.ids[rows_i[p]], self.ids[rows_j[p]], float(distance[p])
             self._alert(
-                f"separation {i} {j}", (a, b) in pairs, i,
+                f"separation {i} {j}", p in pairs, i,
                 f"low separation: {d:.2f} m from vehicle {j} (warned below {limit:g} m, "
                 "twice the collision distance)",
                 f"separation from vehicle {j} back to {d:.2f} m",
@@ -609,18 +727,14 @@ def run_live(
     stop = StopRequest()
     diags = DiagLog()
     metrics = RunMetrics(aircraft_radius=scenario.params.aircraft_radius_m)
-    run: _Run | None = None
+    run: LiveRun | None = None
     outcome: Outcome = "aborted"
     reason = ""
     with _stop_on_signals(stop):
         with contextlib.ExitStack() as stack:
             recorder = stack.enter_context(
-                RunRecorder(
-                    out_dir / "run.rrd", name=f"{scenario.name}_seed{seed}_live",
-                    batch_frames=5, extra_sinks=extra_sinks,
-                    blueprint=default_blueprint(live=True),
-                )
-            )  # fmt: skip
+                live_recorder(out_dir / "run.rrd", f"{scenario.name}_seed{seed}_live", extra_sinks)
+            )
             recorder.log_mission(mission_geometry(scenario))
             try:
                 try:
@@ -629,7 +743,7 @@ def run_live(
                     )
                 except (RuntimeError, OSError, BusConfigError) as exc:
                     raise _StartError(f"could not start the swarm: {exc}") from exc
-                run = _Run(
+                run = LiveRun(
                     scenario, launcher, bus, watch, diags, recorder, status_out, metrics,
                     stop=stop,
                 )  # fmt: skip
@@ -654,6 +768,29 @@ def run_live(
         if finish is not None:
             finish(summary)
     return summary
+
+
+def live_recorder(
+    path: Path, name: str, extra_sinks: SinkFactory | None = None, **options: Any
+) -> RunRecorder:
+    """The recorder of a live run: small batches for live viewing; a batch the recorder's
+    thread is too far behind to take is dropped (counted, and said in an event) rather than
+    stall the watch. `options` go to RunRecorder (a benchmark's what-ifs)."""
+    return RunRecorder(
+        path, name=name, extra_sinks=extra_sinks, blueprint=default_blueprint(live=True),
+        batch_frames=5, drop_when_behind=True, **options,
+    )  # fmt: skip
+
+
+def subscribe_diags(bus: Bus, swarm: str, diags: DiagLog) -> zenoh.Subscriber[None]:
+    """Every agent's diagnostics into `diags`, from Zenoh's thread; undeclare it when done."""
+
+    def on_diag(sample: zenoh.Sample) -> None:
+        # Monitoring only: a malformed diag is dropped (the agents' filters count theirs).
+        with contextlib.suppress(wire.WireError):
+            diags.add(wire.decode_diag(sample.payload.to_bytes()), time.monotonic())
+
+    return bus.session.declare_subscriber(f"meshswarm/{swarm}/uav/*/diag", on_diag)
 
 
 def _start(
@@ -687,13 +824,7 @@ def _start(
         )
     )
 
-    def on_diag(sample: Any) -> None:
-        # Monitoring only: a malformed diag is dropped (the agents' filters count theirs).
-        with contextlib.suppress(wire.WireError):
-            diags.add(wire.decode_diag(sample.payload.to_bytes()), time.monotonic())
-
-    sub = bus.session.declare_subscriber(f"meshswarm/{swarm}/uav/*/diag", on_diag)
-    stack.callback(sub.undeclare)
+    stack.callback(subscribe_diags(bus, swarm, diags).undeclare)
     addresses = launcher.addresses
     bus_watched = [k for k in range(1, launcher.n + 1) if k not in addresses]
     watch = MavlinkWatch(addresses, launcher.origin, bus_watched=bus_watched)
@@ -701,14 +832,14 @@ def _start(
     return launcher, bus, watch
 
 
-def _fly(run: _Run, mission: bytes, preflight_timeout_s: float) -> Outcome:
+def _fly(run: LiveRun, mission: bytes, preflight_timeout_s: float) -> Outcome:
     """Preflight (heartbeats, agents started, mission out, every agent ready), then the go and
     the watched flight."""
     outcome = _preflight(run, mission, preflight_timeout_s)
     return outcome if outcome is not None else _flight(run)
 
 
-def _preflight(run: _Run, mission: bytes, timeout_s: float) -> Outcome | None:
+def _preflight(run: LiveRun, mission: bytes, timeout_s: float) -> Outcome | None:
     """Until every agent is ready and every vehicle's position known; an outcome if the run
     ends before (a vehicle lost, or the time is up)."""
     deadline = time.monotonic() + timeout_s
@@ -749,7 +880,7 @@ def _preflight(run: _Run, mission: bytes, timeout_s: float) -> Outcome | None:
         run.pump()
 
 
-def _flight(run: _Run) -> Outcome:
+def _flight(run: LiveRun) -> Outcome:
     """The go (t = 0), repeated until every agent guides, and the watched flight."""
     run.start_clock()
     run.event("go: every agent ready, t = 0")
@@ -757,10 +888,6 @@ def _flight(run: _Run) -> Outcome:
     go_deadline = time.monotonic() + GO_TIMEOUT_S
     last_go = -math.inf
     all_guiding = False
-    dt = run.scenario.params.sample_period_s
-    target = run.scenario.target_array
-    obstacles = run.scenario.obstacle_array
-    assert run.t0_ms is not None
     while True:
         now = time.monotonic()
         if not all_guiding:
@@ -775,34 +902,46 @@ def _flight(run: _Run) -> Outcome:
             elif now - last_go >= GO_REPEAT_S:
                 last_go = now
                 run.bus.put_raw(wire.command_key(run.launcher.swarm), go)
-        moved = run.pump()
-        positions = run.positions()
-        assert positions is not None  # every vehicle's position was known before the go
-        # Every telemetry update, not only ticks: no contact slips by between frames.
-        if moved:
-            run.metrics.observe_positions(positions, obstacles)
-        if (why := run.lost()) is not None:
-            run.reason = why
-            return "lost_vehicle"
-        # Tick on the vehicles' clock; a poll that spans several periods yields one frame.
-        tick = math.floor((run.vehicle_time_ms() - run.t0_ms) / 1000.0 / dt + 1e-9)
-        if tick < run.ticks:
-            continue
-        run.time_s = tick * dt
-        run.ticks = tick + 1
-        if not moved:  # what a frame records, the metrics have seen (t = 0 included)
-            run.metrics.observe_positions(positions, obstacles)
-        run.recorder.log_frame(run.frame(positions))
-        if np.linalg.norm(positions.mean(axis=0) - target) <= run.scenario.arrival_radius_m:
-            run.arrived_at = run.time_s
-            run.reason = f"centroid within {run.scenario.arrival_radius_m:.0f} m of the target"
-            return "arrived"
-        if run.time_s >= run.scenario.duration_s:
-            run.reason = f"duration {run.scenario.duration_s:.0f} s reached"
-            return "timeout"
+        if (outcome := flight_step(run)) is not None:
+            return outcome
 
 
-def _end(run: _Run, outcome: Outcome) -> None:
+def flight_step(run: LiveRun) -> Outcome | None:
+    """One pass of the watched flight, after the go: poll the links and the bus, check for
+    contacts, and on each tick of the vehicles' clock record a frame and test for arrival and
+    the time limit. The outcome once the run is over (why in `run.reason`), else None. The
+    flight loop and the GCS benchmark both run on it."""
+    assert run.t0_ms is not None
+    moved = run.pump()
+    positions = run.positions()
+    assert positions is not None  # every vehicle's position was known before the go
+    # Between ticks too (every CONTACT_CHECK_MS): no contact slips by between frames.
+    run.observe(positions, moved)
+    if (why := run.lost()) is not None:
+        run.reason = why
+        return "lost_vehicle"
+    # Tick on the vehicles' clock; a poll that spans several periods yields one frame.
+    dt = run.scenario.params.sample_period_s
+    tick = math.floor((run.vehicle_time_ms() - run.t0_ms) / 1000.0 / dt + 1e-9)
+    if tick < run.ticks:
+        return None
+    run.skipped_ticks += tick - run.ticks
+    run.time_s = tick * dt
+    run.ticks = tick + 1
+    run.observe(positions, moved, tick=True)
+    run.recorder.log_frame(run.frame(positions))
+    radius = run.scenario.arrival_radius_m
+    if np.linalg.norm(positions.mean(axis=0) - run.scenario.target_array) <= radius:
+        run.arrived_at = run.time_s
+        run.reason = f"centroid within {radius:.0f} m of the target"
+        return "arrived"
+    if run.time_s >= run.scenario.duration_s:
+        run.reason = f"duration {run.scenario.duration_s:.0f} s reached"
+        return "timeout"
+    return None
+
+
+def _end(run: LiveRun, outcome: Outcome) -> None:
     """Record and say how the run ended, then command hold: abort (the agents' abort action is
     hold) and wait a bounded time for the agents to say so; the launcher then ends every
     process. An agent that never heard it still holds: SIGTERM makes a flying agent leave its
@@ -835,7 +974,7 @@ def _summary(
     scenario: Scenario,
     seed: int,
     speedup: float,
-    run: _Run | None,
+    run: LiveRun | None,
     diags: DiagLog,
     metrics: RunMetrics,
     outcome: Outcome,

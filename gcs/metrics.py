@@ -3,6 +3,7 @@ common swarm measures (safety, order, union, connectivity, clearance). Pure nump
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -15,9 +16,26 @@ IntArray = NDArray[np.int64]
 
 
 def pairwise_distances(positions: FloatArray) -> FloatArray:
-    """(N, N) centre distances."""
-    diff = positions[:, None, :] - positions[None, :, :]
-    return np.asarray(np.linalg.norm(diff, axis=2), dtype=np.float64)
+    """(..., N, 2) positions -> (..., N, N) centre distances."""
+    diff = positions[..., :, None, :] - positions[..., None, :, :]
+    return np.asarray(np.hypot(diff[..., 0], diff[..., 1]), dtype=np.float64)
+
+
+@functools.cache
+def pair_rows(n: int) -> tuple[IntArray, IntArray]:
+    """Rows (i, j) of the pairs i < j of n vehicles, row-major; cached, as a live run asks for
+    the same n a thousand times a second (read-only arrays)."""
+    i, j = (np.asarray(a, dtype=np.int64) for a in np.triu_indices(n, k=1))
+    i.flags.writeable = j.flags.writeable = False
+    return i, j
+
+
+def pair_distances(positions: FloatArray) -> FloatArray:
+    """(..., N, 2) positions -> (..., N(N-1)/2) centre distances of the pairs of `pair_rows`:
+    half the work of `pairwise_distances`."""
+    i, j = pair_rows(positions.shape[-2])
+    diff = positions[..., i, :] - positions[..., j, :]
+    return np.asarray(np.hypot(diff[..., 0], diff[..., 1]), dtype=np.float64)
 
 
 def obstacle_clearances(
@@ -92,12 +110,11 @@ class RunMetrics:
         trace = positions.reshape(-1, *positions.shape[-2:])
         n = trace.shape[1]
         if n >= 2:
-            upper = np.triu_indices(n, k=1)
-            diff = trace[:, :, None, :] - trace[:, None, :, :]
-            pair_distance = np.linalg.norm(diff, axis=3)[:, upper[0], upper[1]]  # (S, pairs)
+            pair_distance = pair_distances(trace)  # (S, pairs)
             self.min_separation_m = min(self.min_separation_m, float(pair_distance.min()))
+            rows_i, rows_j = pair_rows(n)
             for k in np.flatnonzero((pair_distance < 2.0 * self.aircraft_radius).any(axis=0)):
-                self.collided_pairs.add((int(upper[0][k]), int(upper[1][k])))
+                self.collided_pairs.add((int(rows_i[k]), int(rows_j[k])))
         if obstacles.shape[0]:
             clearance = obstacle_clearances(trace, obstacles, self.aircraft_radius).min(axis=0)
             self.min_obstacle_clearance_m = min(
@@ -119,7 +136,7 @@ class RunMetrics:
         self.ticks += 1
         self.max_subswarms = max(self.max_subswarms, n_subswarms)
         if n >= 2:
-            distance = pairwise_distances(positions)[np.triu_indices(n, k=1)]
+            distance = pair_distances(positions)
             self.unsafe_pair_fraction_sum += float(np.mean(distance < 2.0 * self.aircraft_radius))
         self.order_sum += order_parameter(headings)
         self.union_sum += union_measure(n_subswarms, n)

@@ -3,24 +3,32 @@
 One `RunRecorder` per run, wrapping its own `rr.RecordingStream` (never the global one). Two
 layers are written:
 
-- for the viewer: `world/...` (map: obstacles, target, vehicles, DTG arcs, MPC predictions),
-  `metrics/...`, `distances/<id_i>/<id_j>`, `controls/...`, `solver/...`, `state/...`, `events`;
-  a live run adds each agent's own diagnostics, `diag/<series>/<id>` (`DIAG_SERIES`), on the
-  time of the agent's tick rather than the GCS's;
+- for the viewer: `world/...` (map: obstacles, target, the vehicles as the instances of
+  `world/uav`, DTG arcs, MPC predictions), `metrics/...`, `distances/...`, `controls/...`,
+  `solver/...`, `state/...`, `events`. A per-vehicle quantity is one entity whose instances are
+  the vehicles (one named line each in a plot), the distances one entity of every pair
+  (`distances/pairs`) or, for a large swarm, of each vehicle's nearest neighbour
+  (`distances/nearest`). A live run adds each agent's own diagnostics, `diag/<series>/<id>`
+  (`DIAG_SERIES`), on the time of the agent's tick rather than the GCS's;
 - for tools: `trace/mission` (static) and `trace/frame` (one row per tick), the `SwarmFrame`
   fields in float64, so `load_run` gives back exactly what was logged (the viewer layer stores
   positions as float32); `load_run` reads the `diag/` series back too.
 
-Frames are buffered and sent column-wise every `batch_frames` ticks: one `send_columns` per
-entity per batch costs about what one `log` call costs, which keeps recording out of the
-simulator's real-time budget. A live ground station passes a small `batch_frames`.
+Frames are buffered and sent column-wise every `batch_frames` ticks, by a worker thread: the
+cost of a send is per entity (about one `log` call each), and the caller's loop (the simulator's
+physics, the live ground station's watch) never waits for it. `flush()` and `close()` wait until
+everything handed over is sent.
 """
 
 from __future__ import annotations
 
+import atexit
 import logging
+import math
+import queue
 import socket
 import sys
+import threading
 import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -35,6 +43,7 @@ import rerun.blueprint as rrb
 from numpy.typing import NDArray
 from rerun.sinks import LogSinkLike
 
+from gcs.metrics import pair_distances, pair_rows, pairwise_distances
 from gcs.trace import BoolArray, FloatArray, IntArray, MissionGeometry, SwarmFrame
 
 _log = logging.getLogger(__name__)
@@ -83,18 +92,30 @@ DIAG_SERIES = (
 """An agent's per-tick diagnostics as recorded by a live run (`log_diag`): MPC solve and whole
 tick time (ms), slack used and fallback flown (0/1), threats constrained, visible neighbours
 and missed deadlines so far (counts)."""
-_DIAG_FLUSH_SAMPLES = 2000
-"""Diagnostics buffered beyond this are sent even if no frame batch is due."""
+_DIAG_FLUSH_SAMPLES = 20_000
+"""Diagnostics buffered beyond this are sent whatever their time span (a memory bound)."""
+_DiagBuffer = dict[tuple[str, int], list[tuple[float, float]]]
+"""Buffered diagnostics: (series, agent id) -> (time, value) samples."""
 
-
-def vehicle_path(agent_id: int) -> str:
-    """Entity path of one vehicle on the map."""
-    return f"world/uav/{agent_id}"
-
-
-def distance_path(id_i: int, id_j: int) -> str:
-    """Entity path of the distance series between two vehicles (by agent id)."""
-    return f"distances/{id_i}/{id_j}"
+VEHICLES_PATH = "world/uav"
+"""The vehicles on the map: one instance each, in the row order of the frames."""
+PREDICTED_PATH = "world/uav/predicted"
+"""The MPC predictions: one strip per vehicle that has one."""
+PAIRS_PATH = "distances/pairs"
+"""Every pair's distance, one series per pair (i < j by row), up to `record_pairwise_max_n`..."""
+NEAREST_PATH = "distances/nearest"
+"""...beyond it each vehicle's distance to its nearest neighbour, one series per vehicle, and
+the swarm's least separation."""
+MIN_DISTANCE_PATH = "distances/min"
+PER_VEHICLE_SERIES: tuple[tuple[str, str], ...] = (
+    ("controls/u_heading", "u_heading"),
+    ("controls/u_speed", "u_speed"),
+    ("state/speed", "speeds"),
+    ("solver/solve_ms", "solve_ms"),
+    ("solver/slack", "slack_used"),
+    ("solver/fallback", "fallback"),
+)
+"""(entity, SwarmFrame field) of the per-vehicle series: one entity each, one series a vehicle."""
 
 
 def diag_path(series: str, agent_id: int) -> str:
@@ -276,8 +297,11 @@ class RunRecorder:
         extra_sinks: SinkFactory | None = None,
         blueprint: rrb.Blueprint | None = None,
         batch_frames: int = 50,
-        record_pairwise_max_n: int = 60,
+        record_pairwise_max_n: int = 20,
         flush_timeout_s: float = 5.0,
+        max_queued_batches: int = 64,
+        drop_when_behind: bool = False,
+        diag_batch_s: float = 2.0,
     ) -> None:
         """
         path: the .rrd file to write (overwritten).
@@ -287,25 +311,41 @@ class RunRecorder:
             the recording stream.
         blueprint: viewer layout; `default_blueprint()` if None.
         batch_frames: ticks buffered before they are sent column-wise; 1-5 for live viewing
-            (each batch costs ~0.1-0.2 ms per entity, N=10 has ~120 entities).
-        record_pairwise_max_n: above this N, pairwise distance series are not recorded
-            (N(N-1)/2 entities); the trace still holds every position.
+            (a batch costs ~0.1-0.2 ms per entity, about 20 entities whatever N).
+        record_pairwise_max_n: up to this N every pair's distance is a series; above it each
+            vehicle's nearest-neighbour distance and the swarm's minimum are (the trace still
+            holds every position).
         flush_timeout_s: the longest `flush()`/`close()` waits for the sinks (an unreachable
             viewer must not hold up the end of a run).
+        max_queued_batches: batches waiting for the worker thread, at most.
+        drop_when_behind: with that many waiting, drop a new batch (counted in `dropped_frames`
+            and `dropped_diags`, and said in an event) rather than wait: for a live loop that
+            must keep watching; otherwise the caller waits for the worker.
+        diag_batch_s: diagnostics are sent once they span this much sim time: their cost is
+            per series (50 agents have 350), whatever the samples, so a batch takes a few
+            seconds' worth (the viewer sees them that much later).
         """
         self.path = Path(path)
         self.errors = 0
+        self.dropped_frames = 0
+        self.dropped_diags = 0
+        self._errors_lock = threading.Lock()
         self._batch_frames = max(1, int(batch_frames))
         self._pairwise_max_n = record_pairwise_max_n
         self._flush_timeout_s = flush_timeout_s
+        self._drop_when_behind = drop_when_behind
         self._ids: IntArray | None = None
         self._desired_distance = float("nan")
         self._aircraft_radius = 1.0
         self._buffer: list[SwarmFrame] = []
-        self._diag_buffer: dict[tuple[str, int], list[tuple[float, float]]] = {}
+        self._diag_buffer: _DiagBuffer = {}
         self._diag_samples = 0
+        self._diag_span = (math.inf, -math.inf)
+        """Earliest and latest sim time buffered in `_diag_buffer`."""
+        self._diag_batch_s = diag_batch_s
         self._last_time = 0.0
-        self._styled: set[str] = set()
+        self._styled: dict[str, list[str]] = {}
+        """Series names logged per entity (the worker's own)."""
         self._closed = False
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.rec = rr.RecordingStream(
@@ -322,6 +362,17 @@ class RunRecorder:
         # log_time/log_tick would make two recordings of one seed differ; sim_time is the clock.
         self.rec.set_log_time_enabled(False)
         self.rec.set_log_tick_enabled(False)
+        self._queue: queue.Queue[_Batch | None] = queue.Queue(maxsize=max(1, max_queued_batches))
+        # A daemon, so a recorder left open cannot hang the interpreter's exit; the atexit hook
+        # still sends what it holds.
+        self._worker = threading.Thread(target=self._work, name="run-recorder", daemon=True)
+        self._worker.start()
+        atexit.register(self.close)
+
+    @property
+    def thread_id(self) -> int | None:
+        """Native id of the thread that sends the batches (a benchmark reads its CPU)."""
+        return self._worker.native_id
 
     # -- context manager -----------------------------------------------------------------------
 
@@ -400,14 +451,16 @@ class RunRecorder:
                 ),
                 static=True,
             )
-            for agent_id in self._ids:
-                log(
-                    vehicle_path(int(agent_id)),
-                    rr.Points2D.from_fields(
-                        labels=[str(agent_id)], radii=[self._aircraft_radius], draw_order=30.0
-                    ),
-                    static=True,
-                )
+            log(
+                VEHICLES_PATH,
+                rr.Points2D.from_fields(
+                    labels=[str(k) for k in self._ids],
+                    show_labels=True,  # the viewer would hide the labels of a large swarm
+                    radii=[self._aircraft_radius],  # one value: it holds for every instance
+                    draw_order=30.0,
+                ),
+                static=True,
+            )
             log(
                 "metrics/d_bar",
                 rr.SeriesLines(names=["d_bar"], colors=[[220, 40, 40]]),
@@ -436,7 +489,8 @@ class RunRecorder:
             self._failed("log_mission")
 
     def log_frame(self, frame: SwarmFrame) -> None:
-        """One guidance tick. Buffered; sent every `batch_frames` ticks and on close."""
+        """One guidance tick. Buffered; handed to the worker every `batch_frames` ticks and on
+        flush or close."""
         if self._closed:
             return
         try:
@@ -447,7 +501,7 @@ class RunRecorder:
             self._failed("log_frame")
             return
         if len(self._buffer) >= self._batch_frames:
-            self._send_buffer()
+            self._hand_over(frames=True, diags=self._diags_due(), wait=not self._drop_when_behind)
 
     def log_event(
         self, time_s: float, text: str, *, level: str = "INFO", agent_id: int | None = None
@@ -475,25 +529,19 @@ class RunRecorder:
                 if name in DIAG_SERIES and np.isfinite(v):
                     self._diag_buffer.setdefault((name, int(agent_id)), []).append((t, v))
                     self._diag_samples += 1
+            if np.isfinite(t):
+                self._diag_span = (min(self._diag_span[0], t), max(self._diag_span[1], t))
         except Exception:
             self._failed("log_diag")
         if self._diag_samples >= _DIAG_FLUSH_SAMPLES:
-            self._send_diags()
-
-    def log_scalars(self, time_s: float, values: Mapping[str, float]) -> None:
-        """Extra series (e.g. an agent's diagnostics), entity path -> value, at `time_s`."""
-        if self._closed:
-            return
-        try:
-            self.rec.set_time(TIMELINE, duration=float(time_s))
-            for path, value in values.items():
-                self.rec.log(path, rr.Scalars(float(value)))
-        except Exception:
-            self._failed("log_scalars")
+            self._hand_over(frames=False, diags=True, wait=not self._drop_when_behind)
 
     def flush(self) -> None:
         """Send the buffered frames and wait until they reach the sinks."""
-        self._send_buffer()
+        if self._closed:
+            return
+        self._hand_over(frames=True, diags=True, wait=True)
+        self._queue.join()
         try:
             self.rec.flush(timeout_sec=self._flush_timeout_s)
         except Exception:
@@ -505,6 +553,9 @@ class RunRecorder:
             return
         self.flush()
         self._closed = True
+        self._queue.put(None)
+        self._worker.join()
+        atexit.unregister(self.close)
         try:
             # Replacing the sinks finalises the file sink (footer written, file closed).
             self.rec.disconnect()
@@ -514,11 +565,53 @@ class RunRecorder:
     # -- internals -----------------------------------------------------------------------------
 
     def _failed(self, where: str) -> None:
-        self.errors += 1
+        with self._errors_lock:  # the caller's thread and the worker both count
+            self.errors += 1
+            errors = self.errors
         # Full traceback once, then one line each time: a broken tick must not flood the log.
-        _log.warning(
-            "recorder: %s failed (%d so far)", where, self.errors, exc_info=self.errors == 1
-        )
+        _log.warning("recorder: %s failed (%d so far)", where, errors, exc_info=errors == 1)
+
+    def _diags_due(self) -> bool:
+        first, last = self._diag_span
+        return last - first >= self._diag_batch_s
+
+    def _hand_over(self, *, frames: bool, diags: bool, wait: bool) -> None:
+        """The buffered frames and/or diagnostics to the worker; if it is that far behind and
+        `wait` is False, they are dropped, counted and said in an event."""
+        batch = _Batch(self._buffer if frames else [], self._diag_buffer if diags else {})
+        if not batch.frames and not batch.diags:
+            return
+        samples = 0
+        if frames:
+            self._buffer = []
+        if diags:
+            self._diag_buffer, self._diag_span = {}, (math.inf, -math.inf)
+            samples, self._diag_samples = self._diag_samples, 0
+        try:
+            self._queue.put(batch, block=wait)
+        except queue.Full:
+            self.dropped_frames += len(batch.frames)
+            self.dropped_diags += samples
+            self.log_event(
+                self._last_time,
+                f"recorder behind: {len(batch.frames)} frame(s) and {samples} diagnostic(s) not "
+                f"recorded ({self.dropped_frames} frames, {self.dropped_diags} diagnostics so far)",
+                level="WARN",
+            )
+
+    def _work(self) -> None:
+        """The worker thread: send each batch, in order, until the closing None."""
+        while (batch := self._queue.get()) is not None:
+            try:
+                if batch.diags:
+                    self._send_diags(batch.diags)
+                if batch.frames:
+                    self._send_frames(batch.frames)
+            except Exception:
+                self._failed("send batch")
+            finally:
+                self._queue.task_done()
+        self._queue.task_done()
 
     def _vehicle_ids(self, n: int) -> IntArray:
         if self._ids is not None and self._ids.size == n:
@@ -533,31 +626,29 @@ class RunRecorder:
         except Exception:
             self._failed(f"send {path}")
 
-    def _style_once(self, path: str, name: str) -> None:
-        if path not in self._styled:
-            self._styled.add(path)
-            self.rec.log(path, rr.SeriesLines(names=[name]), static=True)
+    def _style(self, path: str, names: list[str]) -> None:
+        """Name the series of an entity (static), once per set of names."""
+        if self._styled.get(path) != names:
+            self._styled[path] = names
+            self.rec.log(path, rr.SeriesLines(names=names), static=True)
 
-    def _send_buffer(self) -> None:
-        self._send_diags()
-        frames, self._buffer = self._buffer, []
-        if not frames:
-            return
+    def _send_series_rows(
+        self, path: str, times: FloatArray, rows: Sequence[NDArray[Any]], names: list[str]
+    ) -> None:
+        """One entity of several series: row k holds every series' value at times[k]."""
         try:
-            self._send_frames(frames)
+            self._style(path, names)
         except Exception:
-            self._failed("send frames")
+            self._failed(f"style {path}")
+        flat = np.concatenate([np.asarray(r, dtype=np.float64).reshape(-1) for r in rows])
+        columns = rr.Scalars.columns(scalars=flat).partition([np.size(r) for r in rows])
+        self._send(path, times, list(columns))
 
-    def _send_diags(self) -> None:
-        batch, self._diag_buffer, self._diag_samples = self._diag_buffer, {}, 0
-        for (name, agent_id), samples in sorted(batch.items()):
+    def _send_diags(self, diags: _DiagBuffer) -> None:
+        for (name, agent_id), samples in sorted(diags.items()):
             path = diag_path(name, agent_id)
-            try:
-                self._style_once(path, f"{name} {agent_id}")
-            except Exception:
-                self._failed(f"style {path}")
             data = np.array(samples, dtype=np.float64)
-            self._send(path, data[:, 0], list(rr.Scalars.columns(scalars=data[:, 1])))
+            self._send_series_rows(path, data[:, 0], list(data[:, 1:]), [f"{name} {agent_id}"])
 
     def _send_frames(self, frames: list[SwarmFrame]) -> None:
         times = np.array([f.time_s for f in frames], dtype=np.float64)
@@ -587,41 +678,35 @@ class RunRecorder:
         self._send("trace/frame", times, cols)
 
     def _send_map(self, frames: list[SwarmFrame], times: FloatArray) -> None:
-        n = max(_n(f) for f in frames)
-        ids = self._vehicle_ids(n)
-        for i in range(n):
-            rows = [f for f in frames if _n(f) > i]
-            # the swarm changed size within the batch: this vehicle skips the short ticks
-            t = times if len(rows) == len(frames) else np.array([f.time_s for f in rows])
-            pos = np.array([f.positions[i] for f in rows])
-            heading = np.array([f.headings[i] for f in rows])
-            speed = np.nan_to_num(np.array([f.speeds[i] for f in rows]), nan=0.0)
-            vec = (speed * _ARROW_SECONDS)[:, None] * np.stack(
-                [np.cos(heading), np.sin(heading)], axis=1
-            )
-            colors = _subswarm_colors(np.array([f.subswarm[i] for f in rows]))
-            path = vehicle_path(int(ids[i]))
-            self._send(
-                path,
-                t,
-                [
-                    *rr.Points2D.columns(positions=pos, colors=colors),
-                    *rr.Arrows2D.columns(origins=pos, vectors=np.nan_to_num(vec), colors=colors),
-                ],
-            )
-            strips: list[FloatArray] = []
-            lengths: list[int] = []
-            for f in rows:
-                p = f.predicted[i] if f.predicted.shape[1] else np.zeros((0, 2))
-                p = p[np.all(np.isfinite(p), axis=1)]
-                if p.shape[0] >= 2:
-                    strips.append(p)
-                lengths.append(1 if p.shape[0] >= 2 else 0)
-            self._send(
-                f"{path}/predicted",
-                t,
-                list(rr.LineStrips2D.columns(strips=strips).partition(lengths)),
-            )
+        counts = [_n(f) for f in frames]  # the swarm may change size within a batch
+        pos = np.concatenate([f.positions for f in frames])
+        heading = np.concatenate([f.headings for f in frames])
+        speed = np.nan_to_num(np.concatenate([f.speeds for f in frames]), nan=0.0)
+        arrow = speed * _ARROW_SECONDS
+        vec = np.column_stack((arrow * np.cos(heading), arrow * np.sin(heading)))
+        colors = _subswarm_colors(np.concatenate([f.subswarm for f in frames]))
+        self._send(
+            VEHICLES_PATH,
+            times,
+            [
+                *rr.Points2D.columns(positions=pos, colors=colors).partition(counts),
+                *rr.Arrows2D.columns(
+                    origins=pos, vectors=np.nan_to_num(vec), colors=colors
+                ).partition(counts),
+            ],
+        )
+        strips: list[FloatArray] = []
+        per_frame: list[int] = []
+        for f in frames:
+            row = [p[np.isfinite(p).all(axis=1)] for p in f.predicted]
+            row = [p for p in row if p.shape[0] >= 2]
+            strips.extend(row)
+            per_frame.append(len(row))
+        self._send(
+            PREDICTED_PATH,
+            times,
+            list(rr.LineStrips2D.columns(strips=strips).partition(per_frame)),
+        )
         for visible, leaf in ((True, "visible"), (False, "hidden")):
             segs = [_arc_segments(f, visible) for f in frames]
             flat = [s for row in segs for s in row]
@@ -632,44 +717,42 @@ class RunRecorder:
             )
 
     def _send_series(self, frames: list[SwarmFrame], times: FloatArray) -> None:
-        def scalars(path: str, values: FloatArray, t: FloatArray = times) -> None:
-            self._send(path, t, list(rr.Scalars.columns(scalars=values)))
+        def scalars(path: str, values: FloatArray) -> None:
+            self._send(path, times, list(rr.Scalars.columns(scalars=values)))
 
         scalars("metrics/d_mean", np.array([f.d_mean_m for f in frames]))
         scalars("metrics/d_bar", np.full(len(frames), self._desired_distance))
         n = max(_n(f) for f in frames)
-        ids = self._vehicle_ids(n)
-        same_n = [f for f in frames if _n(f) == n]
-        t_n = np.array([f.time_s for f in same_n])
-        per_vehicle: tuple[tuple[str, str], ...] = (
-            ("controls/u_heading", "u_heading"),
-            ("controls/u_speed", "u_speed"),
-            ("state/speed", "speeds"),
-            ("solver/solve_ms", "solve_ms"),
-            ("solver/slack", "slack_used"),
-            ("solver/fallback", "fallback"),
-        )
-        for prefix, attr in per_vehicle:
-            matrix = np.array([getattr(f, attr) for f in same_n], dtype=np.float64)
-            for i in range(n):
-                path = f"{prefix}/{ids[i]}"
-                self._style_once(path, f"{attr} {ids[i]}")
-                scalars(path, matrix[:, i], t_n)
-        if n < 2 or n > self._pairwise_max_n:
+        ids = [int(k) for k in self._vehicle_ids(n)]
+        for path, attr in PER_VEHICLE_SERIES:
+            rows = [np.asarray(getattr(f, attr), dtype=np.float64) for f in frames]
+            self._send_series_rows(path, times, rows, [f"{attr} {k}" for k in ids])
+        if n < 2:
             return
-        pos = np.array([f.positions for f in same_n])  # (T, N, 2)
-        dist = pairwise_distances(pos)
-        for i in range(n):
-            for j in range(i + 1, n):
-                path = distance_path(int(ids[i]), int(ids[j]))
-                self._style_once(path, f"d({ids[i]},{ids[j]})")
-                scalars(path, dist[:, i, j], t_n)
+        if n <= self._pairwise_max_n:
+            names = [f"d({ids[i]},{ids[j]})" for i, j in zip(*pair_rows(n), strict=True)]
+            rows = [pair_distances(f.positions) for f in frames]
+            self._send_series_rows(PAIRS_PATH, times, rows, names)
+            return
+        nearest = [_nearest_distances(f.positions) for f in frames]
+        self._send_series_rows(NEAREST_PATH, times, nearest, [f"nearest {k}" for k in ids])
+        lowest = [np.min(r, initial=np.inf, keepdims=True) for r in nearest]
+        self._send_series_rows(MIN_DISTANCE_PATH, times, lowest, ["min separation"])
 
 
-def pairwise_distances(positions: FloatArray) -> FloatArray:
-    """(T, N, 2) positions -> (T, N, N) centre distances."""
-    diff = positions[:, :, None, :] - positions[:, None, :, :]
-    return np.asarray(np.linalg.norm(diff, axis=-1), dtype=np.float64)
+@dataclass(frozen=True)
+class _Batch:
+    """What the worker sends at once: frames, and diagnostics keyed (series, agent id)."""
+
+    frames: list[SwarmFrame]
+    diags: _DiagBuffer
+
+
+def _nearest_distances(positions: FloatArray) -> FloatArray:
+    """(N, 2) positions -> (N,) each vehicle's distance to its nearest neighbour."""
+    distance = pairwise_distances(positions)
+    np.fill_diagonal(distance, np.inf)
+    return np.asarray(distance.min(axis=1), dtype=np.float64)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -37,11 +37,12 @@ from gcs.cli import (
     main,
 )
 from gcs.launch import free_port, udp_client_address
-from gcs.live import MavlinkWatch
-from gcs.metrics import obstacle_clearances
-from gcs.recorder import DIAG_SERIES, load_run
+from gcs.live import CONTACT_CHECK_MS, DiagLog, LiveRun, MavlinkWatch, packet_header
+from gcs.metrics import RunMetrics, obstacle_clearances
+from gcs.recorder import DIAG_SERIES, RunRecorder, load_run
 from gcs.scenario import initial_states, load_scenario
-from sitl.mav import MavCodec, dialect
+from gcs.sim import mission_geometry
+from sitl.mav import MavCodec, SigningConfig, dialect
 from sitl.process import FleetProcess
 from sitl.testing import UdpClient
 
@@ -130,6 +131,107 @@ def test_a_bus_watched_vehicle_follows_its_agents_state_until_its_link_fails() -
     assert v.heard_at == 1.0 and v.xyz[0] == 10.0
     assert not watch.apply_state(wire.StateMessage(**{**state.__dict__, "id": 3}), now=2.0)
     watch.close()
+
+
+def _attitude() -> object:
+    return dialect.MAVLink_attitude_message(1000, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0)
+
+
+def test_packet_header_reads_v1_and_v2_framing() -> None:
+    data = MavCodec(7, 1).encode(_attitude())
+    header = packet_header(data)
+    assert header is not None
+    assert (header.msg_id, header.system, header.size) == (
+        dialect.MAVLINK_MSG_ID_ATTITUDE, 7, len(data)
+    )  # fmt: skip
+    signed = MavCodec(7, 1, SigningConfig(b"k" * 32), time.time).encode(_attitude())
+    header = packet_header(signed)
+    assert header is not None and header.size == len(signed)  # the signature counted
+    # MAVLink 1: STX LEN SEQ SYS COMP MSGID payload CRC (checksum not checked here).
+    v1 = bytes([0xFE, 3, 42, 9, 1, 33]) + b"abc" + b"\0\0"
+    assert packet_header(v1) == (33, 42, 9, len(v1))
+    assert packet_header(b"") is None and packet_header(b"\xfd\x01") is None
+    assert packet_header(b"hello world, no mavlink") is None
+
+
+def test_watch_decodes_only_what_it_reads_and_counts_the_rest_as_link_activity() -> None:
+    watch = MavlinkWatch({1: ("127.0.0.1", 9)}, ORIGIN)
+    try:
+        vehicle, other = MavCodec(7, 1), MavCodec(9, 1)
+        quad, ardupilot = dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_ARDUPILOTMEGA
+        heartbeat = dialect.MAVLink_heartbeat_message(quad, ardupilot, 0, 4, 4, 3)
+        v = watch.vehicles[1]
+        assert not watch.receive(1, vehicle.encode(_attitude()), now=1.0)
+        assert v.heard_at == -math.inf  # not known to be the vehicle before its heartbeat
+        assert not watch.receive(1, vehicle.encode(heartbeat), now=2.0)
+        assert (v.system_id, v.mode, v.heard_at) == (7, "GUIDED", 2.0)
+        assert not watch.receive(1, vehicle.encode(_attitude()), now=3.0)
+        assert v.heard_at == 3.0
+        assert not watch.receive(1, other.encode(_attitude()), now=4.0)
+        assert v.heard_at == 3.0  # another system on the link
+        # Two packets in one datagram (an autopilot may pack them): decoded in full.
+        point = frames.enu_to_geodetic(30.0, 40.0, 20.0, ORIGIN)
+        position = dialect.MAVLink_global_position_int_message(
+            5000, round(point.lat_deg * 1e7), round(point.lon_deg * 1e7),
+            round(point.alt_m * 1e3), 20000, 300, 400, 0, 9000,
+        )  # fmt: skip
+        assert watch.receive(1, vehicle.encode(_attitude()) + vehicle.encode(position), now=5.0)
+        assert v.time_boot_ms == 5000 and v.xyz is not None
+        np.testing.assert_allclose(v.xyz, (30.0, 40.0, 20.0), atol=0.05)
+    finally:
+        watch.close()
+
+
+def test_contact_checks_come_every_physics_step_of_vehicle_time_and_at_each_tick(
+    tmp_path: Path,
+) -> None:
+    scenario = load_scenario(SCENARIO_PATH)
+    watch = MavlinkWatch({}, ORIGIN, bus_watched=[1, 2, 3])
+    checked: list[int] = []
+    metrics = RunMetrics(aircraft_radius=scenario.params.aircraft_radius_m)
+    observe = metrics.observe_positions
+
+    def counted(positions: Any, obstacles: Any) -> None:
+        checked.append(max(v.time_boot_ms for v in watch.vehicles.values()))
+        observe(positions, obstacles)
+
+    metrics.observe_positions = counted  # type: ignore[method-assign]
+    with RunRecorder(tmp_path / "run.rrd", recording_id="c") as recorder:
+        recorder.log_mission(mission_geometry(scenario))
+        bus: Any = None  # not used by the checks
+        run = LiveRun(scenario, _Agents(), bus, watch, DiagLog(), recorder, None, metrics)
+        run.t0_ms = 1000
+        apart = np.array([[0.0, 0.0], [30.0, 0.0], [0.0, 30.0]])
+        touching = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 30.0]])
+        step = CONTACT_CHECK_MS
+        for ms, positions, moved, tick in (
+            (1000, apart, True, False),  # the first: checked
+            (1000 + step // 2, touching, True, False),  # too soon after it...
+            (1000 + step // 2 + 1, touching, False, True),  # ...but a tick checks it
+            (1000 + step // 2 + 2, touching, False, True),  # nothing new since
+            (1000 + step, apart, True, False),  # too soon after the tick's check
+            (1000 + 2 * step, apart, True, False),
+        ):
+            for v in watch.vehicles.values():
+                v.time_boot_ms = ms
+            run.observe(positions, moved, tick=tick)
+    assert checked == [1000, 1000 + step // 2 + 1, 1000 + 2 * step]
+    assert metrics.collided_pairs == {(0, 1)}
+    assert any("low separation" in text for _, _, text in load_run(tmp_path / "run.rrd").events)
+
+
+class _Agents:
+    """A run's `AgentProcesses` with no processes."""
+
+    def __init__(self) -> None:
+        self.swarm = "test"
+        self.agents: dict[int, subprocess.Popen[bytes]] = {}
+
+    def start_agents(self, target_systems: dict[int, int] | None = None) -> None:
+        pass
+
+    def exited(self) -> list[int]:
+        return []
 
 
 def test_bad_run_input_exits_2_with_a_message(

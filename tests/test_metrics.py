@@ -17,6 +17,8 @@ from gcs.metrics import (
     obstacle_clearances,
     order_parameter,
     packing_density,
+    pair_distances,
+    pair_rows,
     pairwise_distances,
     union_measure,
 )
@@ -131,6 +133,18 @@ def test_pairwise_distances_and_clearances() -> None:
     clearance = obstacle_clearances(positions, np.array([[0.0, 10.0, 2.0]]), 1.0)
     np.testing.assert_allclose(clearance, [[7.0], [np.hypot(3, 6) - 3.0]])
     assert obstacle_clearances(positions, np.zeros((0, 3)), 1.0).shape == (2, 0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(min_value=2, max_value=12), st.integers(min_value=1, max_value=3))
+def test_pair_distances_are_the_upper_triangle_of_pairwise(n: int, steps: int) -> None:
+    positions = np.random.default_rng(n * 10 + steps).normal(scale=50.0, size=(steps, n, 2))
+    rows_i, rows_j = pair_rows(n)
+    assert list(zip(rows_i, rows_j, strict=True)) == list(itertools.combinations(range(n), 2))
+    full = pairwise_distances(positions)  # (S, N, N) for a stack of positions
+    np.testing.assert_allclose(pair_distances(positions), full[:, rows_i, rows_j], atol=1e-12)
+    np.testing.assert_allclose(full[0], pairwise_distances(positions[0]), atol=1e-12)
+    assert not rows_i.flags.writeable  # cached: shared by every caller
 
 
 def test_run_metrics_counts_contacts_once_and_keeps_minima() -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -9,16 +11,20 @@ import numpy as np
 import pytest
 import rerun as rr
 
+from gcs.metrics import pairwise_distances
 from gcs.recorder import (
     DIAG_SERIES,
+    MIN_DISTANCE_PATH,
+    NEAREST_PATH,
+    PAIRS_PATH,
+    PER_VEHICLE_SERIES,
+    PREDICTED_PATH,
+    VEHICLES_PATH,
     RunRecorder,
     check_viewer_url,
     default_blueprint,
     diag_path,
-    distance_path,
     load_run,
-    pairwise_distances,
-    vehicle_path,
 )
 from gcs.trace import FloatArray, MissionGeometry, SwarmFrame
 
@@ -141,41 +147,75 @@ def _entity_chunks(path: Path) -> dict[str, list[rr.chunk.Chunk]]:
     return out
 
 
-def test_viewer_entities_per_vehicle_and_pair(tmp_path: Path) -> None:
+def _rows(chunks: list[rr.chunk.Chunk], component: str) -> list[Any]:
+    """The rows of one component over an entity's temporal chunks, in time order."""
+    rows: list[tuple[int, Any]] = []
+    for c in chunks:
+        if c.is_static:
+            continue
+        batch = c.to_record_batch()
+        times = batch.column("sim_time").cast("int64").to_pylist()
+        rows.extend(zip(times, batch.column(component).to_pylist(), strict=True))
+    return [v for _, v in sorted(rows, key=lambda r: r[0])]
+
+
+def _series_names(chunks: list[rr.chunk.Chunk]) -> list[str]:
+    (static,) = [c for c in chunks if c.is_static]
+    return list(static.to_record_batch().column("SeriesLines:names").to_pylist()[-1])
+
+
+def test_viewer_entities_one_per_quantity(tmp_path: Path) -> None:
     frames = _frames()
     _record(tmp_path / "run.rrd", frames)
     chunks = _entity_chunks(tmp_path / "run.rrd")
-    for agent_id in IDS:
-        assert "/" + vehicle_path(int(agent_id)) in chunks
-        assert f"/{vehicle_path(int(agent_id))}/predicted" in chunks
-        for prefix in (
-            "controls/u_heading",
-            "controls/u_speed",
-            "solver/solve_ms",
-            "solver/slack",
-            "solver/fallback",
-        ):
-            assert f"/{prefix}/{agent_id}" in chunks
+    # The vehicles: one instance each, labelled with their ids, the positions as logged.
+    positions = _rows(chunks["/" + VEHICLES_PATH], "Points2D:positions")
+    np.testing.assert_allclose(positions, [f.positions for f in frames], atol=1e-4)
+    (labels,) = [c for c in chunks["/" + VEHICLES_PATH] if c.is_static]
+    assert labels.to_record_batch().column("Points2D:labels").to_pylist()[-1] == [
+        str(k) for k in IDS
+    ]
+    # Agent 7 (row 2) predicted nothing: three strips a tick.
+    strips = _rows(chunks["/" + PREDICTED_PATH], "LineStrips2D:strips")
+    assert [len(s) for s in strips] == [3] * len(frames)
+    np.testing.assert_allclose(strips[0][2], frames[0].predicted[3], atol=1e-4)
+    # Per-vehicle series: one entity each, one named series a vehicle.
+    for path, attr in PER_VEHICLE_SERIES:
+        names = _series_names(chunks["/" + path])
+        assert names == [f"{attr} {k}" for k in IDS]
+        values = _rows(chunks["/" + path], "Scalars:scalars")
+        expected = np.array([getattr(f, attr) for f in frames], dtype=np.float64)
+        np.testing.assert_array_equal(values, expected, err_msg=path)
     for path in ("/world/obstacles", "/world/target", "/world/target/arrival"):
         assert all(c.is_static for c in chunks[path])
     assert "/world/arcs/visible" in chunks and "/world/arcs/hidden" in chunks
 
-    # The distance series hold the distances between the named vehicles, in float64.
+    # Every pair's distance (i < j by row), in float64, named by the vehicles' ids.
     dist = pairwise_distances(np.array([f.positions for f in frames]))
-    for i, j in ((0, 1), (0, 3), (2, 3)):
-        rows = [c for c in chunks["/" + distance_path(int(IDS[i]), int(IDS[j]))] if not c.is_static]
-        values = [
-            v[0] for c in rows for v in c.to_record_batch().column("Scalars:scalars").to_pylist()
-        ]
-        np.testing.assert_allclose(values, dist[:, i, j], rtol=0, atol=1e-12)
+    pairs = np.array(_rows(chunks["/" + PAIRS_PATH], "Scalars:scalars"))
+    upper = np.triu_indices(len(IDS), k=1)
+    np.testing.assert_allclose(pairs, dist[:, upper[0], upper[1]], rtol=0, atol=1e-12)
+    assert _series_names(chunks["/" + PAIRS_PATH])[:3] == ["d(3,5)", "d(3,7)", "d(3,9)"]
+    assert "/" + NEAREST_PATH not in chunks
 
     # Hidden arcs: one segment per tick (rows 0-3), drawn between those vehicles.
-    hidden = [c for c in chunks["/world/arcs/hidden"] if not c.is_static]
-    strips = [
-        s for c in hidden for s in c.to_record_batch().column("LineStrips2D:strips").to_pylist()
-    ]
-    assert [len(s) for s in strips] == [1] * len(frames)
-    np.testing.assert_allclose(strips[0][0], frames[0].positions[[0, 3]], atol=1e-4)
+    hidden = _rows(chunks["/world/arcs/hidden"], "LineStrips2D:strips")
+    assert [len(s) for s in hidden] == [1] * len(frames)
+    np.testing.assert_allclose(hidden[0][0], frames[0].positions[[0, 3]], atol=1e-4)
+
+
+def test_a_large_swarm_records_nearest_neighbour_distances(tmp_path: Path) -> None:
+    frames = _frames()
+    _record(tmp_path / "run.rrd", frames, record_pairwise_max_n=3)
+    chunks = _entity_chunks(tmp_path / "run.rrd")
+    assert "/" + PAIRS_PATH not in chunks
+    dist = pairwise_distances(np.array([f.positions for f in frames]))
+    dist[:, np.arange(4), np.arange(4)] = np.inf
+    nearest = np.array(_rows(chunks["/" + NEAREST_PATH], "Scalars:scalars"))
+    np.testing.assert_allclose(nearest, dist.min(axis=2), rtol=0, atol=1e-12)
+    assert _series_names(chunks["/" + NEAREST_PATH]) == [f"nearest {k}" for k in IDS]
+    least = np.array(_rows(chunks["/" + MIN_DISTANCE_PATH], "Scalars:scalars"))
+    np.testing.assert_allclose(least[:, 0], dist.min(axis=(1, 2)), rtol=0, atol=1e-12)
 
 
 def test_blueprint_is_saved_with_the_recording(tmp_path: Path) -> None:
@@ -316,3 +356,56 @@ def test_load_run_refuses_a_foreign_recording(tmp_path: Path) -> None:
     other.disconnect()
     with pytest.raises(ValueError, match="no meshswarm trace"):
         load_run(tmp_path / "other.rrd")
+
+
+def test_a_recorder_far_behind_drops_whole_batches_and_says_so(tmp_path: Path) -> None:
+    frames = _frames(3)
+    release = threading.Event()
+    rec = RunRecorder(
+        tmp_path / "run.rrd", recording_id="b", batch_frames=1, max_queued_batches=1,
+        drop_when_behind=True,
+    )  # fmt: skip
+    rec.log_mission(_mission())
+    send = rec._send_frames
+
+    def stalled(frames: list[SwarmFrame]) -> None:
+        release.wait(10.0)
+        send(frames)
+
+    rec._send_frames = stalled  # type: ignore[method-assign]
+    rec.log_frame(frames[0])  # the worker takes it and stalls
+    deadline = time.monotonic() + 5.0
+    while rec._queue.qsize() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    rec.log_frame(frames[1])  # waits in the queue
+    rec.log_frame(frames[2])  # no room: dropped, and the caller does not wait
+    release.set()
+    rec.close()  # waits for the stalled worker: nothing handed over is lost
+    assert (rec.dropped_frames, rec.errors) == (1, 0)
+    run = load_run(tmp_path / "run.rrd")
+    np.testing.assert_array_equal(run.times, [frames[0].time_s, frames[1].time_s])
+    ((_, level, text),) = run.events
+    assert level == "WARN" and text.startswith("recorder behind: 1 frame(s)")
+
+
+def test_diagnostics_go_out_once_they_span_a_batch(tmp_path: Path) -> None:
+    sent: list[int] = []
+    with RunRecorder(
+        tmp_path / "run.rrd", recording_id="s", batch_frames=1, diag_batch_s=1.0
+    ) as rec:
+        send = rec._send_diags
+
+        def counted(diags: Any) -> None:
+            sent.append(sum(len(v) for v in diags.values()))
+            send(diags)
+
+        rec._send_diags = counted  # type: ignore[method-assign]
+        rec.log_mission(_mission())
+        for k, frame in enumerate(_frames(10, dt=0.2)):
+            rec.log_diag(frame.time_s, 3, {"solve_ms": 1.0 + k})
+            rec.log_frame(frame)  # a batch each: the diagnostics go once they span 1 s
+        rec._queue.join()
+        assert sent == [6]  # t = 0 .. 1.0 s
+    assert sent == [6, 4]  # the rest on close
+    _, values = load_run(tmp_path / "run.rrd").diag_series("solve_ms", 3)
+    np.testing.assert_allclose(values, 1.0 + np.arange(10))
