@@ -553,6 +553,7 @@ class LiveRun:
         solve_ms = np.full(n, np.nan)
         slack = np.zeros(n, dtype=bool)
         fallback = np.zeros(n, dtype=bool)
+        command = np.full((n, 2), np.nan)
         now = time.monotonic()
         with self.diags.lock:
             latest = dict(self.diags.latest)
@@ -564,6 +565,8 @@ class LiveRun:
             predicted[row, : path.shape[0]] = path
             solve_ms[row] = diag.solver_ms
             slack[row], fallback[row] = diag.slack_used, diag.fallback
+            if diag.status == "guiding":  # otherwise no command was flown this tick
+                command[row] = diag.command
         vehicles = [self.watch.vehicles[k] for k in self.ids]
         headings = np.array([v.heading for v in vehicles])
         swarm_d_mean = d_mean(positions, topology)
@@ -580,8 +583,8 @@ class LiveRun:
             positions=positions,
             speeds=np.array([v.speed for v in vehicles]),
             headings=headings,
-            u_speed=np.full(n, np.nan),  # agents do not publish their command
-            u_heading=np.full(n, np.nan),
+            u_speed=command[:, 0],  # each agent's latest (u_V, u_psi), from its diag
+            u_heading=command[:, 1],
             arcs=topology.arcs,
             arc_visible=topology.visible,
             subswarm=topology.subswarm,

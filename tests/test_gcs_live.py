@@ -363,6 +363,13 @@ def test_live_run_arrives_after_the_handshake_and_its_recording_agrees_with_its_
     final = run.positions[-1].mean(axis=0)
     assert np.linalg.norm(final - scenario.target_array) <= scenario.arrival_radius_m
 
+    # The agents' commands (from their diags) are the recording's controls, within limits.
+    flown = np.isfinite(run.u_speed)
+    assert flown.mean() > 0.9
+    p = scenario.params
+    assert (np.abs(run.u_speed[flown]) <= p.accel_tangential_max_mps2 + 1e-6).all()
+    assert np.abs(run.u_heading[np.isfinite(run.u_heading)]).max() > 0.0
+
     # Ready / go: every agent was ready before the go (t = 0) and none guided before it.
     events = run.events
     assert any(t == 0.0 and text.startswith("go:") for t, _, text in events), events
