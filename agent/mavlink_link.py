@@ -69,6 +69,11 @@ IN_PROGRESS = int(dialect.MAV_RESULT_IN_PROGRESS)
 RETRYABLE = frozenset(
     {int(dialect.MAV_RESULT_TEMPORARILY_REJECTED), int(dialect.MAV_RESULT_FAILED)}
 )
+HOVER_PERIOD_MS = 100
+"""Vehicle time between the hover setpoints that keep PX4 in OFFBOARD while nothing else is
+flown (PX4 wants > 2 Hz and leaves OFFBOARD after COM_OF_LOSS_T, 1 s by default, without)."""
+OFFBOARD_PRESTREAM_MS = 1000
+"""Vehicle time setpoints stream before the switch to OFFBOARD (PX4's docs: over a second)."""
 
 
 class LinkError(RuntimeError):
@@ -322,6 +327,8 @@ class MavlinkLink:
         self._acks: deque[tuple[int, int]] = deque(maxlen=64)
         self.counters: Counter[str] = Counter()
         self._last_heartbeat_sent = -math.inf
+        self._setpoint_sent_ms: int | None = None
+        """Vehicle time (time_boot_ms) of the latest setpoint sent."""
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
@@ -506,7 +513,6 @@ class MavlinkLink:
     def set_mode(self, mode: FlightMode, timeout_s: float, idle: Idle = _no_idle) -> None:
         """Switch mode, retried while refused (an EKF without position refuses GUIDED), and
         confirmed by the heartbeat."""
-        wanted = custom_mode(self.autopilot, mode)
         deadline = self.clock() + timeout_s
         params = set_mode_params(self.autopilot, mode)
         while True:
@@ -515,10 +521,7 @@ class MavlinkLink:
                 raise LinkError(f"vehicle {self.target_system}: mode {mode.value} not reached")
             self.command(dialect.MAV_CMD_DO_SET_MODE, params, timeout_s=remaining, idle=idle)
             try:
-                self.wait(
-                    lambda: self.heartbeat is not None and self.heartbeat.custom_mode == wanted,
-                    min(3.0, max(deadline - self.clock(), 0.0)), f"mode {mode.value}", idle,
-                )  # fmt: skip
+                self._wait_mode(mode, min(3.0, max(deadline - self.clock(), 0.0)), idle)
                 return
             except LinkError:
                 continue
@@ -541,13 +544,51 @@ class MavlinkLink:
 
     def send_velocity(self, v_east: float, v_north: float, psi_rate: float) -> None:
         t = self.fix.time_boot_ms if self.fix is not None else 0
+        self._setpoint_sent_ms = t
         self.send(velocity_setpoint(self.target_system, t, v_east, v_north, psi_rate))
+
+    def keep_guided(self) -> None:
+        """Call often while in guided mode with nothing to fly. PX4 leaves OFFBOARD without a
+        setpoint stream, so it gets a hover setpoint every HOVER_PERIOD_MS of vehicle time (paced
+        by telemetry, so a faster SITL gets them as often in its time, and a silent one none);
+        ArduPilot's GUIDED holds by itself."""
+        fix = self.fix
+        if self.autopilot is not Autopilot.PX4 or fix is None:
+            return
+        last = self._setpoint_sent_ms
+        if last is None or not 0 <= fix.time_boot_ms - last < HOVER_PERIOD_MS:
+            self.send_velocity(0.0, 0.0, 0.0)
+
+    def _keeping_guided(self, idle: Idle) -> Idle:
+        def streaming() -> None:
+            self.keep_guided()
+            idle()
+
+        return streaming
+
+    def enter_guided(self, timeout_s: float, idle: Idle = _no_idle) -> None:
+        """Switch to the mode the agent flies its setpoints in: GUIDED on ArduPilot; OFFBOARD on
+        PX4, which refuses it unless setpoints already stream, so hover setpoints stream for
+        OFFBOARD_PRESTREAM_MS of vehicle time first and go on during the switch."""
+        if self.autopilot is Autopilot.PX4:
+            streaming = self._keeping_guided(idle)
+            self.wait(lambda: self.fix is not None, timeout_s, "position telemetry", idle)
+            assert self.fix is not None
+            start = self.fix.time_boot_ms
+            self.wait(
+                lambda: self.fix is not None
+                and self.fix.time_boot_ms - start >= OFFBOARD_PRESTREAM_MS,
+                timeout_s, "setpoint stream", streaming,
+            )  # fmt: skip
+            idle = streaming
+        self.set_mode(FlightMode.GUIDED, timeout_s, idle)
 
     def hold(self, timeout_s: float = 5.0, idle: Idle = _no_idle) -> None:
         """Leave the vehicle holding where it is: on ArduPilot a GUIDED position target (no
-        timeout, no RC needed), on PX4 AUTO.LOITER."""
+        timeout, no RC needed), on PX4 AUTO.LOITER (with hover setpoints until it is there, so a
+        slow switch cannot trip the offboard-loss failsafe first)."""
         if self.autopilot is Autopilot.PX4:
-            self.set_mode(FlightMode.HOLD, timeout_s, idle)
+            self.set_mode(FlightMode.HOLD, timeout_s, self._keeping_guided(idle))
             return
         if self.fix is not None:
             self.send(
@@ -555,7 +596,21 @@ class MavlinkLink:
             )
 
     def return_to_launch(self, timeout_s: float, idle: Idle = _no_idle) -> None:
-        self.command(dialect.MAV_CMD_NAV_RETURN_TO_LAUNCH, (), timeout_s=timeout_s, idle=idle)
+        """NAV_RETURN_TO_LAUNCH (ArduPilot RTL, PX4 AUTO.RTL), confirmed by the heartbeat."""
+        self._mode_command(dialect.MAV_CMD_NAV_RETURN_TO_LAUNCH, FlightMode.RTL, timeout_s, idle)
 
     def land(self, timeout_s: float, idle: Idle = _no_idle) -> None:
-        self.command(dialect.MAV_CMD_NAV_LAND, (), timeout_s=timeout_s, idle=idle)
+        """NAV_LAND (ArduPilot LAND, PX4 AUTO.LAND), confirmed by the heartbeat."""
+        self._mode_command(dialect.MAV_CMD_NAV_LAND, FlightMode.LAND, timeout_s, idle)
+
+    def _mode_command(self, command: int, mode: FlightMode, timeout_s: float, idle: Idle) -> None:
+        deadline = self.clock() + timeout_s
+        self.command(command, (), timeout_s=timeout_s, idle=idle)
+        self._wait_mode(mode, max(deadline - self.clock(), 0.5), idle)
+
+    def _wait_mode(self, mode: FlightMode, timeout_s: float, idle: Idle) -> None:
+        wanted = custom_mode(self.autopilot, mode)
+        self.wait(
+            lambda: self.heartbeat is not None and self.heartbeat.custom_mode == wanted,
+            timeout_s, f"mode {mode.value}", idle,
+        )  # fmt: skip

@@ -225,6 +225,12 @@ class SwarmRun:
                     client.hello()
             self.pump()
 
+    def pump_for(self, vehicle_s: float) -> None:
+        """Keep watching for about vehicle_s of simulated time (wall time x speedup)."""
+        wall_s = vehicle_s / self.speedup
+        start = time.monotonic()
+        self.until(lambda: time.monotonic() - start > wall_s, wall_s + 10.0, f"{vehicle_s:g} s")
+
     def all_status(self, status: str, ids: set[int] | None = None) -> bool:
         ids = ids if ids is not None else set(range(1, self.n + 1))
         return all(self.watch.status.get(k) == status for k in ids)

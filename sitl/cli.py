@@ -20,6 +20,7 @@ import numpy as np
 from agent import frames
 from sitl.fleet import FleetConfig, FleetCore, FleetServer, VehicleSpec
 from sitl.mav import SigningConfig, parse_key
+from sitl.vehicle import VEHICLE_CLASSES
 
 DEFAULT_HOME = frames.GeoPoint(-35.363261, 149.165230, 584.0)  # ArduPilot SITL's CMAC field
 
@@ -98,7 +99,7 @@ def read_positions(path: Path, n: int) -> list[tuple[float, float]]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="sitl-fleet", description="N simulated MAVLink 2 multicopters (ArduPilot Copter-like)"
+        prog="sitl-fleet", description="N simulated MAVLink 2 multicopters (ArduCopter or PX4)"
     )
     p.add_argument("--n", type=int, default=1, help="number of vehicles (system ids 1..N)")
     p.add_argument(
@@ -125,6 +126,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--signing-key", default=None, help="MAVLink 2 signing key: 64 hex digits or a passphrase"
+    )
+    p.add_argument(
+        "--autopilot",
+        choices=sorted(VEHICLE_CLASSES),
+        default="ardupilot",
+        help="whose behaviour the vehicles show: ArduPilot Copter (GUIDED) or PX4 (OFFBOARD)",
     )
     p.add_argument("--physics-hz", type=float, default=50.0, help="physics rate, Hz")
     p.add_argument("--log-level", default="WARNING", help="logging level")
@@ -160,6 +167,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
             physics_hz=args.physics_hz,
             ready_after_s=args.ready_after,
             signing=signing,
+            autopilot=args.autopilot,
         )
     except ValueError as exc:
         raise CliError(str(exc)) from exc

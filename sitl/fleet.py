@@ -25,7 +25,7 @@ from agent import frames
 from sitl import dynamics
 from sitl.mav import MavCodec, Message, SigningConfig
 from sitl.model import HEADING
-from sitl.vehicle import CommandRow, Outbox, Vehicle
+from sitl.vehicle import VEHICLE_CLASSES, CommandRow, Outbox
 
 log = logging.getLogger(__name__)
 
@@ -59,10 +59,14 @@ class FleetConfig:
     client_timeout_s: float = 30.0
     """Wall seconds of silence after which a client stops getting telemetry."""
     max_clients: int = 16
+    autopilot: str = "ardupilot"
+    """The vehicles' personality: "ardupilot" (Copter) or "px4" (see `sitl.vehicle`)."""
 
     def __post_init__(self) -> None:
         if not self.vehicles:
             raise ValueError("a fleet needs at least one vehicle")
+        if self.autopilot not in VEHICLE_CLASSES:
+            raise ValueError(f"autopilot must be one of {', '.join(VEHICLE_CLASSES)}")
         ids = [v.system_id for v in self.vehicles]
         if len(set(ids)) != len(ids):
             raise ValueError("vehicle system ids must be unique")
@@ -90,8 +94,9 @@ class FleetCore:
 
     def __init__(self, config: FleetConfig, wall_clock: Callable[[], float] = time.time) -> None:
         self.config = config
+        vehicle_class = VEHICLE_CLASSES[config.autopilot]
         self.vehicles = [
-            Vehicle(spec.system_id, spec.home, ready_after_s=config.ready_after_s)
+            vehicle_class(spec.system_id, spec.home, ready_after_s=config.ready_after_s)
             for spec in config.vehicles
         ]
         self.codecs = [

@@ -1,8 +1,11 @@
 """The parameters a SITL vehicle serves over the MAVLink parameter protocol.
 
-Names and units follow ArduPilot Copter where it has the same parameter (WPNAV_SPEED in cm/s,
-GUID_TIMEOUT in s, ...), so a client written against ArduPilot reads and sets them unchanged;
-the model's own knobs carry the SIM_ prefix and SI units (degrees where the name says DEG).
+Each autopilot personality has its own table (`ARDUPILOT`, `PX4`): names and units follow that
+autopilot where it has the same parameter (ArduPilot's WPNAV_SPEED in cm/s and GUID_TIMEOUT in s;
+PX4's MPC_XY_VEL_MAX in m/s, COM_OF_LOSS_T in s, MIS_TAKEOFF_ALT in m), so a client written
+against it reads and sets them unchanged; the model's own knobs carry the SIM_ prefix and SI
+units (degrees where the name says DEG) in both. Defaults of the flight envelope are the model's
+(`VehicleLimits`, `Gains`), not the autopilot's, so both personalities fly the same vehicle.
 A set outside the range, non-finite, or breaking a cross-check is refused: the value stays and
 PARAM_VALUE echoes it, which is how the protocol says no.
 """
@@ -27,17 +30,32 @@ class ParamSpec:
     read_only: bool = False
 
 
-def _specs(limits: VehicleLimits, gains: Gains) -> tuple[ParamSpec, ...]:
+@dataclass(frozen=True)
+class Knob:
+    """Where one quantity of the flight envelope lives in a table: SI value = param * scale."""
+
+    name: str
+    scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class ParamTable:
+    """One autopilot's parameters in protocol order, and which of them set the envelope."""
+
+    specs: tuple[ParamSpec, ...]
+    sysid: str
+    speed_max: Knob
+    accel_max: Knob
+    climb_max: Knob
+    descent_max: Knob
+
+    def spec(self, name: str) -> ParamSpec | None:
+        return next((s for s in self.specs if s.name == name), None)
+
+
+def _sim_specs(limits: VehicleLimits, gains: Gains) -> tuple[ParamSpec, ...]:
+    """The model's own knobs, the same under every personality."""
     return (
-        ParamSpec("SYSID_THISMAV", 1, 1, 250, "MAVLink system id (read-only here)", True),
-        ParamSpec("WPNAV_SPEED", limits.speed_max_mps * 100, 20, 5000, "max speed, cm/s"),
-        ParamSpec("WPNAV_ACCEL", limits.accel_max_mps2 * 100, 50, 5000, "max accel, cm/s/s"),
-        ParamSpec("WPNAV_SPEED_UP", gains.climb_max_mps * 100, 10, 1000, "climb rate, cm/s"),
-        ParamSpec("WPNAV_SPEED_DN", gains.descent_max_mps * 100, 10, 500, "descent rate, cm/s"),
-        ParamSpec("LAND_SPEED", 50, 30, 200, "final landing descent rate, cm/s"),
-        ParamSpec("RTL_ALT", 1500, 0, 800000, "RTL return altitude above home, cm"),
-        ParamSpec("GUID_TIMEOUT", 3, 0.1, 60, "stop if no GUIDED setpoint for this long, s"),
-        ParamSpec("DISARM_DELAY", 10, 0, 127, "auto-disarm after landed this long, s; 0 off"),
         ParamSpec("SIM_SPD_MIN", limits.speed_min_mps, 0, 20, "min horizontal speed, m/s"),
         ParamSpec("SIM_LAT_ACC", limits.lateral_accel_max_mps2, 0.1, 50, "max lateral accel"),
         ParamSpec(
@@ -55,8 +73,57 @@ def _specs(limits: VehicleLimits, gains: Gains) -> tuple[ParamSpec, ...]:
     )
 
 
-SPECS: tuple[ParamSpec, ...] = _specs(VehicleLimits(), Gains())
-_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in SPECS}
+def _ardupilot(limits: VehicleLimits, gains: Gains) -> ParamTable:
+    specs = (
+        ParamSpec("SYSID_THISMAV", 1, 1, 250, "MAVLink system id (read-only here)", True),
+        ParamSpec("WPNAV_SPEED", limits.speed_max_mps * 100, 20, 5000, "max speed, cm/s"),
+        ParamSpec("WPNAV_ACCEL", limits.accel_max_mps2 * 100, 50, 5000, "max accel, cm/s/s"),
+        ParamSpec("WPNAV_SPEED_UP", gains.climb_max_mps * 100, 10, 1000, "climb rate, cm/s"),
+        ParamSpec("WPNAV_SPEED_DN", gains.descent_max_mps * 100, 10, 500, "descent rate, cm/s"),
+        ParamSpec("LAND_SPEED", 50, 30, 200, "final landing descent rate, cm/s"),
+        ParamSpec("RTL_ALT", 1500, 0, 800000, "RTL return altitude above home, cm"),
+        ParamSpec("GUID_TIMEOUT", 3, 0.1, 60, "stop if no GUIDED setpoint for this long, s"),
+        ParamSpec("DISARM_DELAY", 10, 0, 127, "auto-disarm after landed this long, s; 0 off"),
+    )
+    return ParamTable(
+        specs + _sim_specs(limits, gains), "SYSID_THISMAV",
+        Knob("WPNAV_SPEED", 0.01), Knob("WPNAV_ACCEL", 0.01),
+        Knob("WPNAV_SPEED_UP", 0.01), Knob("WPNAV_SPEED_DN", 0.01),
+    )  # fmt: skip
+
+
+def _px4(limits: VehicleLimits, gains: Gains) -> ParamTable:
+    # Values and ranges after PX4's parameter reference (commander, navigator, mc_pos_control);
+    # COM_OBL_RC_ACT 6 (terminate) and 7 (disarm), and NAV_RCL_ACT's terminate and disarm, are
+    # not emulated, so they are outside the ranges here.
+    specs = (
+        ParamSpec("MAV_SYS_ID", 1, 1, 250, "MAVLink system id (read-only here)", True),
+        ParamSpec("MPC_XY_VEL_MAX", limits.speed_max_mps, 0.2, 50, "max horizontal speed, m/s"),
+        ParamSpec("MPC_ACC_HOR", limits.accel_max_mps2, 0.5, 50, "max horizontal accel, m/s/s"),
+        ParamSpec("MPC_Z_VEL_MAX_UP", gains.climb_max_mps, 0.1, 10, "max climb rate, m/s"),
+        ParamSpec("MPC_Z_VEL_MAX_DN", gains.descent_max_mps, 0.1, 5, "max descent rate, m/s"),
+        ParamSpec("MPC_TKO_SPEED", 1.5, 0.6, 5, "takeoff climb rate, m/s"),
+        ParamSpec("MPC_LAND_SPEED", 0.7, 0.6, 2, "final landing descent rate, m/s"),
+        ParamSpec("MIS_TAKEOFF_ALT", 2.5, 0, 1000, "default and least takeoff altitude, m"),
+        ParamSpec("RTL_RETURN_ALT", 60, 0, 1000, "RTL return altitude above home, m"),
+        ParamSpec("COM_OF_LOSS_T", 1.0, 0, 60, "offboard setpoint loss timeout, s"),
+        ParamSpec("COM_OBL_RC_ACT", 0, 0, 5, "offboard loss: 0-2 manual (no RC: NAV_RCL_ACT) "
+                  "3 return 4 land 5 hold"),
+        ParamSpec("NAV_RCL_ACT", 2, 1, 3, "manual control loss: 1 hold 2 return 3 land"),
+        ParamSpec("COM_DISARM_LAND", 2.0, -1, 20, "auto-disarm after landing, s; <= 0 off"),
+        ParamSpec("COM_DISARM_PRFLT", 10.0, -1, 60, "auto-disarm if no takeoff, s; <= 0 off"),
+    )  # fmt: skip
+    return ParamTable(
+        specs + _sim_specs(limits, gains), "MAV_SYS_ID",
+        Knob("MPC_XY_VEL_MAX"), Knob("MPC_ACC_HOR"),
+        Knob("MPC_Z_VEL_MAX_UP"), Knob("MPC_Z_VEL_MAX_DN"),
+    )  # fmt: skip
+
+
+ARDUPILOT: ParamTable = _ardupilot(VehicleLimits(), Gains())
+PX4: ParamTable = _px4(VehicleLimits(), Gains())
+SPECS: tuple[ParamSpec, ...] = ARDUPILOT.specs
+"""ArduPilot's table, the default personality's."""
 
 
 class ParamError(ValueError):
@@ -66,34 +133,41 @@ class ParamError(ValueError):
 class ParamStore:
     """One vehicle's parameter values, in protocol order."""
 
-    def __init__(self, system_id: int, overrides: Mapping[str, float] | None = None) -> None:
-        self._values: dict[str, float] = {s.name: float(s.default) for s in SPECS}
-        self._values["SYSID_THISMAV"] = float(system_id)
+    def __init__(
+        self,
+        system_id: int,
+        overrides: Mapping[str, float] | None = None,
+        table: ParamTable = ARDUPILOT,
+    ) -> None:
+        self.table = table
+        self._values: dict[str, float] = {s.name: float(s.default) for s in table.specs}
+        self._values[table.sysid] = float(system_id)
         for name, value in (overrides or {}).items():
             self.set(name, value)
 
     def __len__(self) -> int:
-        return len(SPECS)
+        return len(self.table.specs)
 
     def __iter__(self) -> Iterator[tuple[int, str, float]]:
-        for index, spec in enumerate(SPECS):
+        for index, spec in enumerate(self.table.specs):
             yield index, spec.name, self._values[spec.name]
 
     def __getitem__(self, name: str) -> float:
         return self._values[name]
 
     def index_of(self, name: str) -> int | None:
-        for index, spec in enumerate(SPECS):
+        for index, spec in enumerate(self.table.specs):
             if spec.name == name:
                 return index
         return None
 
     def name_at(self, index: int) -> str | None:
-        return SPECS[index].name if 0 <= index < len(SPECS) else None
+        specs = self.table.specs
+        return specs[index].name if 0 <= index < len(specs) else None
 
     def set(self, name: str, value: float) -> None:
         """Set one value or raise ParamError, leaving every value unchanged."""
-        spec = _BY_NAME.get(name)
+        spec = self.table.spec(name)
         if spec is None:
             raise ParamError(f"unknown parameter {name!r}")
         if spec.read_only:
@@ -103,24 +177,32 @@ class ParamStore:
         trial = dict(self._values)
         trial[name] = float(value)
         try:
-            _limits_from(trial)
-            _gains_from(trial)
+            _limits_from(self.table, trial)
+            _gains_from(self.table, trial)
         except ValueError as exc:
             raise ParamError(f"{name}={value} refused: {exc}") from exc
         self._values = trial
 
     def limits(self) -> VehicleLimits:
-        return _limits_from(self._values)
+        return _limits_from(self.table, self._values)
+
+    def speed_max_mps(self) -> float:
+        """The horizontal speed limit, without building the whole VehicleLimits."""
+        return _si(self.table.speed_max, self._values)
 
     def gains(self) -> Gains:
-        return _gains_from(self._values)
+        return _gains_from(self.table, self._values)
 
 
-def _limits_from(v: Mapping[str, float]) -> VehicleLimits:
-    accel = v["WPNAV_ACCEL"] / 100.0
+def _si(knob: Knob, v: Mapping[str, float]) -> float:
+    return v[knob.name] * knob.scale
+
+
+def _limits_from(table: ParamTable, v: Mapping[str, float]) -> VehicleLimits:
+    accel = _si(table.accel_max, v)
     return VehicleLimits(
         speed_min_mps=v["SIM_SPD_MIN"],
-        speed_max_mps=v["WPNAV_SPEED"] / 100.0,
+        speed_max_mps=_si(table.speed_max, v),
         accel_min_mps2=-accel,
         accel_max_mps2=accel,
         lateral_accel_max_mps2=v["SIM_LAT_ACC"],
@@ -128,7 +210,7 @@ def _limits_from(v: Mapping[str, float]) -> VehicleLimits:
     )
 
 
-def _gains_from(v: Mapping[str, float]) -> Gains:
+def _gains_from(table: ParamTable, v: Mapping[str, float]) -> Gains:
     return Gains(
         tau_speed_s=v["SIM_TAU_SPD"],
         tau_course_s=v["SIM_TAU_CRS"],
@@ -136,7 +218,7 @@ def _gains_from(v: Mapping[str, float]) -> Gains:
         tau_climb_s=v["SIM_TAU_CLMB"],
         tau_yaw_s=v["SIM_TAU_YAW"],
         snap_speed_mps=v["SIM_SNAP_SPD"],
-        climb_max_mps=v["WPNAV_SPEED_UP"] / 100.0,
-        descent_max_mps=v["WPNAV_SPEED_DN"] / 100.0,
+        climb_max_mps=_si(table.climb_max, v),
+        descent_max_mps=_si(table.descent_max, v),
         yaw_rate_max_rps=math.radians(v["SIM_YAW_DEG"]),
     )

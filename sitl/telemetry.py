@@ -41,7 +41,9 @@ _NOT_READY = (
     | dialect.MAV_SYS_STATUS_PREARM_CHECK
 )
 
-FLIGHT_SW_VERSION = (4 << 24) | (5 << 16) | (0 << 8) | 255  # reported as ArduPilot 4.5.0 official
+# AUTOPILOT_VERSION.flight_sw_version: major << 24 | minor << 16 | patch << 8 | 255 (official).
+FLIGHT_SW_VERSION = (4 << 24) | (5 << 16) | (0 << 8) | 255  # reported as ArduPilot 4.5.0
+PX4_FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0
 CAPABILITIES = (
     dialect.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     | dialect.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
@@ -73,11 +75,15 @@ class VehicleStatus:
     system_id: int
     home: frames.GeoPoint
     custom_mode: int
-    guided_like: bool
+    mode_flags: int
+    """HEARTBEAT base_mode flags of the flight mode (besides custom-mode and armed)."""
     armed: bool
     ready: bool
     landed_state: int
     target: TargetEcho | None
+    autopilot: int
+    """MAV_AUTOPILOT_* of the personality."""
+    flight_sw_version: int
 
 
 def _ms(now_s: float) -> int:
@@ -97,19 +103,13 @@ def _position(snap: Snapshot, status: VehicleStatus) -> frames.GeoPoint:
 
 
 def heartbeat(status: VehicleStatus, snap: Snapshot, now_s: float) -> Message:
-    base = (
-        dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        | dialect.MAV_MODE_FLAG_STABILIZE_ENABLED
-        | dialect.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-    )
-    if status.guided_like:
-        base |= dialect.MAV_MODE_FLAG_GUIDED_ENABLED
+    base = dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | status.mode_flags
     if status.armed:
         base |= dialect.MAV_MODE_FLAG_SAFETY_ARMED
     state = dialect.MAV_STATE_ACTIVE if status.armed else dialect.MAV_STATE_STANDBY
     return dialect.MAVLink_heartbeat_message(
         dialect.MAV_TYPE_QUADROTOR,
-        dialect.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        status.autopilot,
         base,
         status.custom_mode,
         state,
@@ -259,7 +259,7 @@ def position_target_local_ned(status: VehicleStatus, snap: Snapshot, now_s: floa
 def autopilot_version(status: VehicleStatus, snap: Snapshot, now_s: float) -> Message:
     return dialect.MAVLink_autopilot_version_message(
         CAPABILITIES,
-        FLIGHT_SW_VERSION,
+        status.flight_sw_version,
         0,
         0,
         0,
@@ -305,6 +305,21 @@ DEFAULT_RATES_HZ: dict[int, float] = {
     dialect.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 2.0,
 }
 """Streams sent unasked (simulated time), changeable with SET_MESSAGE_INTERVAL."""
+
+PX4_DEFAULT_RATES_HZ: dict[int, float] = {
+    dialect.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    dialect.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    dialect.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
+    dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
+    dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1.0,
+    dialect.MAVLINK_MSG_ID_ATTITUDE: 15.0,
+    dialect.MAVLINK_MSG_ID_VFR_HUD: 4.0,
+    dialect.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+    dialect.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    dialect.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
+    dialect.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 1.5,
+}
+"""The same streams at the rates of PX4's 'Normal' MAVLink mode (the GCS link's default)."""
 
 # REQUEST_DATA_STREAM groups, after ArduPilot's stream assignment.
 DATA_STREAMS: dict[int, tuple[int, ...]] = {

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Iterator
@@ -10,7 +11,15 @@ from pathlib import Path
 import pytest
 
 from agent import frames
-from agent.mavlink_link import FlightMode, LinkError, MavlinkLink, Message, own_state
+from agent.mavlink_link import (
+    Autopilot,
+    FlightMode,
+    LinkError,
+    MavlinkLink,
+    Message,
+    custom_mode,
+    own_state,
+)
 from sitl.process import FleetProcess
 
 ORIGIN = frames.GeoPoint(40.8518, 14.2681, 0.0)
@@ -18,27 +27,29 @@ OFFSET = (30.0, 40.0)  # the vehicle's home, east/north of the mission origin
 SPEEDUP = 10.0
 
 
-@pytest.fixture
-def fleet(tmp_path: Path) -> Iterator[FleetProcess]:
+@contextlib.contextmanager
+def one_vehicle(tmp_path: Path, *extra: str) -> Iterator[MavlinkLink]:
+    """A one-vehicle sitl-fleet process (EKF ready after 4 s) and a link to it."""
     positions = tmp_path / "positions.txt"
     positions.write_text(f"{OFFSET[0]},{OFFSET[1]}\n")
     args = [
         "--n", "1", "--base-port", "0", "--speedup", str(SPEEDUP), "--ready-after", "4",
         "--home", f"{ORIGIN.lat_deg},{ORIGIN.lon_deg},{ORIGIN.alt_m}",
-        "--positions", str(positions),
+        "--positions", str(positions), *extra,
     ]  # fmt: skip
-    with FleetProcess(args) as proc:
-        yield proc
+    with FleetProcess(args) as fleet:
+        host, port = fleet.addresses[1]
+        mav = MavlinkLink(f"udpout:{host}:{port}", target_system=1, source_system=1)
+        try:
+            yield mav
+        finally:
+            mav.close()
 
 
 @pytest.fixture
-def link(fleet: FleetProcess) -> Iterator[MavlinkLink]:
-    host, port = fleet.addresses[1]
-    mav = MavlinkLink(f"udpout:{host}:{port}", target_system=1, source_system=1)
-    try:
+def link(tmp_path: Path) -> Iterator[MavlinkLink]:
+    with one_vehicle(tmp_path) as mav:
         yield mav
-    finally:
-        mav.close()
 
 
 def collect(link: MavlinkLink, vehicle_s: float, timeout_s: float = 10.0) -> list[Message]:
@@ -134,3 +145,43 @@ def test_refused_command_fails_at_its_deadline(link: MavlinkLink) -> None:
     link.request_streams(20.0, 5.0)
     with pytest.raises(LinkError, match="not accepted"):
         link.takeoff(10.0, timeout_s=1.5)  # disarmed: refused, retried, then given up
+
+
+def test_px4_path_hold_arm_takeoff_offboard_and_the_abort_modes(tmp_path: Path) -> None:
+    """The agent's PX4 sequence against the SITL's PX4 personality: Hold (refused until the EKF
+    is ready), arm, NAV_TAKEOFF (AMSL), OFFBOARD after a setpoint stream, velocity flight, and
+    the abort actions as PX4 modes."""
+    with one_vehicle(tmp_path, "--autopilot", "px4") as link:
+        hb = link.wait_heartbeat(5.0)
+        assert hb.autopilot is Autopilot.PX4
+        link.request_streams(20.0, 5.0)
+        link.set_mode(FlightMode.HOLD, 10.0)
+        assert link.counters["refused"] >= 1  # TEMPORARILY_REJECTED before the EKF is ready
+        link.arm(5.0)
+        link.takeoff(10.0, 5.0)
+        link.wait(lambda: link.fix is not None and link.fix.relative_alt_m >= 9.7, 15.0,
+                  "altitude", lambda: None)  # fmt: skip
+        link.wait(lambda: link.heartbeat is not None
+                  and link.heartbeat.custom_mode == custom_mode(Autopilot.PX4, FlightMode.HOLD),
+                  5.0, "Hold after the takeoff", lambda: None)  # fmt: skip
+        link.enter_guided(10.0)
+        assert link.heartbeat is not None and link.heartbeat.custom_mode == 6 << 16  # OFFBOARD
+        assert link.fix is not None
+        start = own_state(link.fix, link.yaw, ORIGIN)
+        fly(link, 4.0, 0.0, 0.0, 3.0)
+        moved = own_state(link.fix, link.yaw, ORIGIN)
+        assert moved.x - start.x > 6.0 and abs(moved.y - start.y) < 1.0
+        assert moved.up == pytest.approx(10.0, abs=0.5)
+        # Guided with nothing to fly: keep_guided's hover setpoints hold OFFBOARD past
+        # COM_OF_LOSS_T (1 s), where a silent link would fail safe.
+        end = link.fix.time_boot_ms + 3000
+        link.wait(lambda: link.fix is not None and link.fix.time_boot_ms >= end, 10.0, "hover",
+                  link.keep_guided)  # fmt: skip
+        assert link.heartbeat.custom_mode == 6 << 16
+        assert own_state(link.fix, link.yaw, ORIGIN).speed < 0.3
+        for abort, mode in ((link.hold, FlightMode.HOLD), (link.return_to_launch, FlightMode.RTL),
+                            (link.land, FlightMode.LAND)):  # fmt: skip
+            abort(5.0)
+            assert link.heartbeat.custom_mode == custom_mode(Autopilot.PX4, mode)
+        link.wait(lambda: link.heartbeat is not None and not link.heartbeat.armed, 20.0,
+                  "disarmed after landing", lambda: None)  # fmt: skip

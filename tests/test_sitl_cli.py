@@ -9,7 +9,8 @@ import pytest
 
 from agent import frames
 from sitl import cli
-from sitl.fleet import FleetConfig
+from sitl.fleet import FleetConfig, FleetCore
+from sitl.vehicle import Px4Vehicle
 
 
 def _config(*args: str) -> FleetConfig:
@@ -59,6 +60,17 @@ def test_outs_and_signing() -> None:
     hex_key = "ab" * 32
     signing = _config("--signing-key", hex_key).signing
     assert signing is not None and signing.secret_key == bytes.fromhex(hex_key)
+
+
+def test_autopilot_personality() -> None:
+    assert _config().autopilot == "ardupilot"
+    config = _config("--autopilot", "px4")
+    assert config.autopilot == "px4"
+    assert all(isinstance(v, Px4Vehicle) for v in FleetCore(config).vehicles)
+    with pytest.raises(SystemExit):  # argparse: not one of the choices
+        _config("--autopilot", "inav")
+    with pytest.raises(ValueError, match="autopilot must be one of"):
+        FleetConfig(vehicles=config.vehicles, autopilot="inav")
 
 
 @pytest.mark.parametrize(
