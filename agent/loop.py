@@ -33,10 +33,12 @@ from agent.guidance.tick import Mission, TickResult, agent_tick
 from agent.mavlink_link import (
     Autopilot,
     FlightMode,
+    Heartbeat,
     LinkError,
     MavlinkLink,
     OwnState,
     ShutdownError,
+    custom_mode,
     own_state,
 )
 from agent.peers import PeerTable, PeerView
@@ -163,6 +165,24 @@ class Guidance:
         ids = np.concatenate([[self.agent_id], peers.ids])
         neighbours = tuple(int(ids[r]) for r in result.visible_neighbours)
         return Decision(ve, vn, rate, arrived, result, neighbours)
+
+
+class OverrideWatch:
+    """Tells when the vehicle has left guided mode while the agent flies it: only after a
+    heartbeat has shown guided mode since guiding began, so an older heartbeat still carrying
+    the previous mode cannot count."""
+
+    def __init__(self, autopilot: Autopilot) -> None:
+        self.guided = custom_mode(autopilot, FlightMode.GUIDED)
+        self.seen_guided = False
+
+    def taken(self, heartbeat: Heartbeat | None) -> bool:
+        if heartbeat is None:
+            return False
+        if heartbeat.custom_mode == self.guided:
+            self.seen_guided = True
+            return False
+        return self.seen_guided
 
 
 def tick_phase_ms(agent_id: int, period_ms: int) -> int:
@@ -421,11 +441,20 @@ class Agent:
         gc.collect()
         gc.freeze()
         self.status = "guiding"
+        override = OverrideWatch(link.autopilot)
         while not self.stop.is_set():
             link.poll(0.05)
             for command in self.bus.take_commands():
                 if command.action == "abort" and self.status in ("guiding", "arrived", "ready"):
                     self._abort()
+            if self.status in ("guiding", "failsafe_telemetry") and override.taken(link.heartbeat):
+                # A pilot, the GCS or the autopilot's own failsafe took the vehicle out of
+                # guided mode: it is theirs now, never fought back.
+                log.warning(
+                    "agent %d: vehicle left guided mode (custom_mode %s); not commanding",
+                    cfg.agent_id, link.heartbeat.custom_mode if link.heartbeat else "?",
+                )  # fmt: skip
+                self.status = "overridden"
             fix = link.fix
             if fix is None or self.clock() - link.fix_received_s > cfg.telemetry_timeout_s:
                 self._telemetry_failsafe()

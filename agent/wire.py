@@ -41,7 +41,7 @@ MAX_LIST: Final = 1024
 """Longest list (neighbours, predicted points, obstacles) accepted in one message."""
 
 AgentStatus = Literal[
-    "waiting_mission", "preflight", "ready", "guiding", "arrived", "holding", "aborted",
+    "waiting_mission", "preflight", "ready", "guiding", "arrived", "overridden", "aborted",
     "failsafe_telemetry", "stopped",
 ]  # fmt: skip
 AbortAction = Literal["hold", "rtl", "land"]

@@ -13,11 +13,12 @@ import pytest
 from agent import frames, wire
 from agent.cli import CliError, build_parser, config_from_args, main
 from agent.guidance.setpoint import SetpointShaper
-from agent.loop import Guidance, MissionSpec, tick_phase_ms
+from agent.loop import Guidance, MissionSpec, OverrideWatch, tick_phase_ms
 from agent.mavlink_link import (
     VELOCITY_YAW_RATE_MASK,
     Autopilot,
     FlightMode,
+    Heartbeat,
     PositionFix,
     custom_mode,
     dialect,
@@ -215,3 +216,13 @@ def test_tick_phases_spread_over_the_period() -> None:
     assert all(0 <= p < 200 for p in phases)
     assert len(set(phases)) == 10
     assert max(b - a for a, b in itertools.pairwise(phases)) < 50  # no big gap
+
+
+def test_override_counts_only_after_guided_mode_was_seen() -> None:
+    watch = OverrideWatch(Autopilot.PX4)
+    guided = custom_mode(Autopilot.PX4, FlightMode.GUIDED)
+    hold = custom_mode(Autopilot.PX4, FlightMode.HOLD)
+    assert not watch.taken(None)
+    assert not watch.taken(Heartbeat(Autopilot.PX4, hold, True, 0.0))  # an older heartbeat
+    assert not watch.taken(Heartbeat(Autopilot.PX4, guided, True, 1.0))
+    assert watch.taken(Heartbeat(Autopilot.PX4, hold, True, 2.0))

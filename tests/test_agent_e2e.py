@@ -20,10 +20,13 @@ from agent.bus import Bus, BusSettings
 from agent.loop import MissionSpec
 from agent.testing import SwarmRun, flood, free_port
 from gcs.scenario import Scenario, load_scenario
+from sitl.mav import dialect
+from sitl.vehicle import Mode
 
 pytestmark = pytest.mark.slow
 
 SCENARIO_PATH = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / "s1_n3.toml"
+ACCEPTED = dialect.MAV_RESULT_ACCEPTED
 SPEEDUP = 3.0  # wall-clock latency counts SPEEDUP times in vehicle time: keep margin
 PREFLIGHT_DEADLINE_S = 40.0
 RUN_DEADLINE_S = 300.0 / SPEEDUP + 30.0
@@ -189,3 +192,29 @@ def test_lone_agent_mission_from_bus_failsafe_and_sigterm_hold(
         assert math.hypot(x1 - held.x, y1 - held.y) < 1.5
         assert math.hypot(x2 - x1, y2 - y1) < 0.3
         assert run.watch.min_clearance_m >= 0.0
+
+
+def test_a_pilot_taking_the_vehicle_out_of_guided_is_never_fought(
+    tmp_path: Path, scenario: Scenario
+) -> None:
+    """Mid-flight another ground station switches the vehicle to LOITER: the agent says it is
+    overridden, stops commanding (the vehicle holds where it was) and does not switch back."""
+    alone = replace(scenario, swarm=replace(scenario.swarm, n=1))
+    with swarm_run(tmp_path, "e2e_override", alone) as run:
+        run.until(lambda: run.all_status("guiding"), PREFLIGHT_DEADLINE_S, "preflight")
+        run.pump_for(5.0)
+        assert run.watch.states[1].speed > 2.0
+        loiter = float(Mode.LOITER)
+        assert run.truth[1].command(1, dialect.MAV_CMD_DO_SET_MODE, (1, loiter)) == ACCEPTED
+        run.until(lambda: run.all_status("overridden"), 10.0, "override noticed")
+        assert "left guided mode" in run.log(1)
+        run.pump_for(8.0)  # LOITER brakes to a stop; no setpoint drags it on
+        x1, y1, _ = run.watch.positions[1]
+        run.pump_for(4.0)
+        x2, y2, _ = run.watch.positions[1]
+        assert math.hypot(x2 - x1, y2 - y1) < 0.5
+        heartbeat = next(
+            m for m in reversed(run.truth[1].received) if m.get_type() == "HEARTBEAT"
+        )
+        assert heartbeat.custom_mode == int(Mode.LOITER)  # still the pilot's mode
+        assert run.all_status("overridden")
