@@ -25,7 +25,7 @@ from agent import frames, wire
 from agent.bus import Bus, BusSettings
 from gcs.launch import GCS_SLOT, SwarmLauncher, free_port
 from gcs.metrics import obstacle_clearances
-from gcs.scenario import Scenario, initial_states
+from gcs.scenario import Scenario
 from sitl.process import FleetProcess
 from sitl.testing import UdpClient
 
@@ -52,30 +52,6 @@ class Watch:
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
-class _Launcher(SwarmLauncher):
-    """A SwarmLauncher whose fleet gets extra sitl-fleet arguments (e.g. --autopilot px4).
-
-    Its start_fleet repeats SwarmLauncher's argument list; a `fleet_args` of SwarmLauncher
-    itself (gcs/launch.py) would make this class unnecessary."""
-
-    def __init__(self, *args: Any, fleet_args: tuple[str, ...], **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.fleet_args = fleet_args
-
-    def start_fleet(self) -> None:
-        if not self.fleet_args:
-            super().start_fleet()
-            return
-        positions = self.workdir / "positions.txt"
-        starts = initial_states(self.scenario, self.seed)[:, :2]
-        positions.write_text("".join(f"{e},{n}\n" for e, n in starts))
-        o = self.origin
-        args = ["--n", str(self.n), "--base-port", "0", "--speedup", str(self.speedup),
-                "--ready-after", str(self.ready_after_s), "--positions", str(positions),
-                "--home", f"{o.lat_deg},{o.lon_deg},{o.alt_m}", *self.fleet_args]  # fmt: skip
-        self._fleet = self._stack.enter_context(FleetProcess(args, new_session=True))
-
-
 class SwarmRun:
     """sitl-fleet + one agent per vehicle (`gcs.launch.SwarmLauncher`) + an observer on the bus;
     a context manager."""
@@ -99,7 +75,7 @@ class SwarmRun:
         self.mission_file = mission_file
         """False: agents start without --mission and wait for it on the bus."""
         self.n = scenario.swarm.n
-        self.launcher = _Launcher(
+        self.launcher = SwarmLauncher(
             workdir, swarm, scenario, speedup, seed, fleet_args=fleet_args,
             mission_path=scenario_path if mission_file else None, agent_args=agent_args,
         )  # fmt: skip

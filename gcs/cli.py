@@ -276,7 +276,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     summary = run_live(
         scenario, args.seed, out_dir, args.speedup,
-        status_out=status, attach=attach, extra_sinks=sinks, finish=write,
+        status_out=status, attach=attach, autopilot=args.autopilot, extra_sinks=sinks,
+        finish=write,
     )  # fmt: skip
     code = LIVE_EXIT_CODES[summary["outcome"]]
     recording = out_dir / "run.rrd"
@@ -358,6 +359,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="also stream the run to a running rerun viewer, e.g. "
         "rerun+http://127.0.0.1:9876/proxy",
     )
+    run.add_argument(
+        "--autopilot", choices=["ardupilot", "px4"], default="ardupilot",
+        help="personality of the built-in SITL's vehicles (ArduPilot Copter or PX4)",
+    )  # fmt: skip
     run.add_argument(
         "--attach",
         nargs="+",

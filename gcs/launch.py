@@ -59,14 +59,17 @@ class SwarmLauncher:
         agent_args: Sequence[str] = (),
         ready_after_s: float = 2.0,
         attach: Sequence[str] = (),
+        fleet_args: Sequence[str] = (),
     ) -> None:
         """mission_path: passed to the agents as --mission; None: they wait for it on the bus.
-        attach: one MAVLink connection per vehicle (vehicle k = the k-th); no fleet is started."""
+        attach: one MAVLink connection per vehicle (vehicle k = the k-th); no fleet is started.
+        fleet_args: extra sitl-fleet arguments, e.g. ("--autopilot", "px4")."""
         self.workdir, self.swarm, self.scenario = workdir, swarm, scenario
         self.speedup, self.seed, self.mission_path = speedup, seed, mission_path
         self.agent_args = tuple(agent_args)
         self.ready_after_s = ready_after_s
         self.attach = tuple(attach)
+        self.fleet_args = tuple(fleet_args)
         self.n = len(self.attach) if self.attach else scenario.swarm.n
         lat, lon, alt = scenario.geo.origin
         self.origin = frames.GeoPoint(lat, lon, alt)
@@ -121,7 +124,8 @@ class SwarmLauncher:
             FleetProcess(
                 ["--n", str(self.n), "--base-port", "0", "--speedup", str(self.speedup),
                  "--ready-after", str(self.ready_after_s),
-                 "--home", f"{o.lat_deg},{o.lon_deg},{o.alt_m}", "--positions", str(positions)],
+                 "--home", f"{o.lat_deg},{o.lon_deg},{o.alt_m}", "--positions", str(positions),
+                 *self.fleet_args],
                 new_session=True,
             )
         )  # fmt: skip

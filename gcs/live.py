@@ -715,6 +715,7 @@ def run_live(
     status_out: TextIO | None = sys.stdout,
     preflight_timeout_s: float = 120.0,
     attach: Sequence[str] = (),
+    autopilot: str = "ardupilot",
     extra_sinks: SinkFactory | None = None,
     finish: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
@@ -742,7 +743,7 @@ def run_live(
             try:
                 try:
                     launcher, bus, watch = _start(
-                        stack, scenario, seed, out_dir, speedup, swarm, attach, diags
+                        stack, scenario, seed, out_dir, speedup, swarm, attach, diags, autopilot
                     )
                 except (RuntimeError, OSError, BusConfigError) as exc:
                     raise _StartError(f"could not start the swarm: {exc}") from exc
@@ -805,6 +806,7 @@ def _start(
     swarm: str,
     attach: Sequence[str],
     diags: DiagLog,
+    autopilot: str = "ardupilot",
 ) -> tuple[SwarmLauncher, Bus, MavlinkWatch]:
     """The fleet (unless attached), the GCS's bus session (its diags into `diags`) and its
     MAVLink watch, each registered on `stack` to be ended. The agents start later, once their
@@ -812,7 +814,7 @@ def _start(
     launcher = stack.enter_context(
         SwarmLauncher(
             out_dir, swarm, scenario, speedup, seed, agent_args=("--abort-action", "hold"),
-            attach=attach,
+            attach=attach, fleet_args=("--autopilot", autopilot),
         )
     )  # fmt: skip
     if not attach:
