@@ -199,10 +199,15 @@ class Bus:
             wire.state_key(swarm, own_id), express=True
         )
         self._diag_pub = self.session.declare_publisher(wire.diag_key(swarm, own_id))
-        self._subs = [
-            self.session.declare_subscriber(
-                wire.all_states_key(swarm), self._on_state, allowed_origin=remote
-            ),
+        # Peers' states wait in a ring inside Zenoh (Rust, no GIL) and are decoded by the
+        # caller's thread in `pump`: Zenoh's thread never takes the GIL from a guidance tick,
+        # and a flood costs a bounded ring, the oldest entries dropped first.
+        self._state_sub = self.session.declare_subscriber(
+            wire.all_states_key(swarm), zenoh.handlers.RingChannel(MAX_QUEUED),
+            allowed_origin=remote,
+        )  # fmt: skip
+        self._subs: list[zenoh.Subscriber[Any]] = [
+            self._state_sub,
             self.session.declare_subscriber(wire.mission_key(swarm), self._on_mission),
             self.session.declare_subscriber(wire.command_key(swarm), self._on_command),
         ]
@@ -246,8 +251,11 @@ class Bus:
             self.callback_errors += 1
             log.exception("bus: callback failed")
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        self._guarded(self._handle_state, sample)
+    def pump(self) -> None:
+        """Decode and filter the states waiting in the ring, stamped with the clock now: call
+        it often (the agent does at every telemetry poll), so the stamp is close to arrival."""
+        while (sample := self._state_sub.try_recv()) is not None:
+            self._guarded(self._handle_state, sample)
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
         self._guarded(self._handle_mission, sample)
@@ -291,6 +299,7 @@ class Bus:
 
     def take_states(self) -> list[tuple[wire.StateMessage, float]]:
         """Accepted peer states since the last call, with the clock reading when heard."""
+        self.pump()
         with self._lock:
             out = list(self._states)
             self._states.clear()

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -109,6 +110,12 @@ def build_parser() -> argparse.ArgumentParser:
         "(default 0.5 s: the built-in SITL's; a tuned ArduPilot or PX4 copter is 0.3-0.6 s; "
         "0: an ideal vehicle, as the in-process simulator flies)",
     )  # fmt: skip
+    p.add_argument(
+        "--realtime-priority", type=int, default=None, metavar="N",
+        help="run the guidance loop's thread round-robin real-time at priority N (1-99), as "
+        "a companion computer set up for control does; needs CAP_SYS_NICE (refused: a warning, "
+        "normal scheduling); the bus threads keep normal priority",
+    )  # fmt: skip
     p.add_argument("--log-level", default="INFO", help="logging level")
     return p
 
@@ -186,7 +193,15 @@ def _p50_p99(samples: list[float]) -> str:
     return f"{ordered[len(ordered) // 2]:.2f}/{p99:.2f}"
 
 
-def run(config: AgentConfig) -> int:
+def _make_realtime(priority: int) -> None:
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(priority))
+        log.info("guidance loop scheduled round-robin real-time at priority %d", priority)
+    except (OSError, AttributeError) as exc:
+        log.warning("real-time priority refused (%s); normal scheduling", exc)
+
+
+def run(config: AgentConfig, realtime_priority: int | None = None) -> int:
     """Fly one agent until SIGINT/SIGTERM; returns the exit status."""
     stop = threading.Event()
 
@@ -200,6 +215,10 @@ def run(config: AgentConfig) -> int:
         except (LinkError, BusConfigError) as exc:
             print(f"swarm-agent: {exc}", file=sys.stderr)
             return 1
+        if realtime_priority is not None:
+            # After the bus session started its threads: only this (the loop's) thread turns
+            # real-time, the threads it already spawned keep their normal priority.
+            _make_realtime(realtime_priority)
         try:
             status = agent.run()
         finally:
@@ -227,7 +246,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CliError as exc:
         print(f"swarm-agent: {exc}", file=sys.stderr)
         return 2
-    return run(config)
+    priority = args.realtime_priority
+    if priority is not None and not 1 <= priority <= 99:
+        print("swarm-agent: --realtime-priority must lie within 1..99", file=sys.stderr)
+        return 2
+    return run(config, priority)
 
 
 if __name__ == "__main__":

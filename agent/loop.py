@@ -323,6 +323,7 @@ class Agent:
         """Runs between polls of every wait: cancels on shutdown, keeps the swarm informed."""
         if self.stop.is_set():
             raise ShutdownError()
+        self.bus.pump()  # peers' states stamped close to their arrival, even before guiding
         now = self.clock()
         period = self.spec.params.sample_period_s if self.spec is not None else 0.2
         if now - self._last_idle_publish >= period:
@@ -444,6 +445,7 @@ class Agent:
         override = OverrideWatch(link.autopilot)
         while not self.stop.is_set():
             link.poll(0.05)
+            self.bus.pump()
             for command in self.bus.take_commands():
                 if command.action == "abort" and self.status in ("guiding", "arrived", "ready"):
                     self._abort()

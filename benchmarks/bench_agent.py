@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -40,11 +39,14 @@ def percentiles(samples: list[float]) -> str:
     )
 
 
-def bench_agents(scenario_path: Path, window_s: float, speedup: float) -> None:
+def bench_agents(
+    scenario_path: Path, window_s: float, speedup: float, realtime_priority: int | None
+) -> None:
     scenario = load_scenario(scenario_path)
+    extra = ("--realtime-priority", str(realtime_priority)) if realtime_priority else ()
     with (
         tempfile.TemporaryDirectory() as tmp,
-        SwarmRun(Path(tmp), "bench", scenario, scenario_path, speedup) as run,
+        SwarmRun(Path(tmp), "bench", scenario, scenario_path, speedup, agent_args=extra) as run,
     ):
         n = scenario.swarm.n
         rss: dict[int, float] = {}
@@ -70,7 +72,11 @@ def bench_agents(scenario_path: Path, window_s: float, speedup: float) -> None:
         with run.watch.lock:
             ticks = list(run.watch.tick_ms)
         missed = {k: d.missed_deadlines for k, d in run.watch.diags.items()}
-        print(f"{n} agents, speedup {speedup:g}, {time.monotonic() - started:.1f} s guided")
+        policy = f"real-time priority {realtime_priority}" if realtime_priority else "normal"
+        print(
+            f"{n} agents ({policy} scheduling), speedup {speedup:g}, "
+            f"{time.monotonic() - started:.1f} s guided"
+        )
         print(f"  tick latency telemetry->setpoint: {percentiles(ticks)}")
         print(f"  missed deadlines per agent: {missed}")
         print(f"  RSS per agent (max over run): {max(rss.values()):.1f} MB max, "
@@ -85,9 +91,7 @@ def bench_agents(scenario_path: Path, window_s: float, speedup: float) -> None:
 
 def bench_bus(samples: int, rate_hz: float) -> None:
     pa, pb = free_port(), free_port()
-    sent: dict[int, float] = {}
     latencies: list[float] = []
-    got = threading.Event()
     with (
         Bus(BusSettings(listen=(f"tcp/127.0.0.1:{pa}",)), "bench", 1, time.monotonic, 5.0) as a,
         Bus(
@@ -95,34 +99,38 @@ def bench_bus(samples: int, rate_hz: float) -> None:
             "bench", 2, time.monotonic, 5.0,
         ) as b,
     ):  # fmt: skip
-        original = b._handle_state
-
-        def timed(key: str, payload: bytes) -> None:
-            arrived = time.perf_counter()
-            original(key, payload)
-            for state, _ in b.take_states():
-                if state.seq in sent:
-                    latencies.append(1e3 * (arrived - sent[state.seq]))
-            got.set()
-
-        b._handle_state = timed  # type: ignore[method-assign]  # measure at the callback
         base = wire.StateMessage(1, 0, 0, 500.0, 100.0, 40.85, 14.26, 20.0, 5.0, 1.5, 0.3, 5.0,
                                  "guiding")  # fmt: skip
+
+        def arrival(seq: int, timeout_s: float) -> float | None:
+            """When b takes state `seq`, polling as an agent's loop does (here every 0.1 ms)."""
+            deadline = time.perf_counter() + timeout_s
+            while time.perf_counter() < deadline:
+                if any(state.seq == seq for state, _ in b.take_states()):
+                    return time.perf_counter()
+                time.sleep(1e-4)
+            return None
+
         seq = 0
-        deadline = time.monotonic() + 10.0
-        while not got.is_set() and time.monotonic() < deadline:  # link up
+        for _ in range(200):  # link up
             seq += 1
             a.publish_state(replace(base, seq=seq))
-            got.wait(0.05)
-        latencies.clear()
+            if arrival(seq, 0.05) is not None:
+                break
         period = 1.0 / rate_hz
+        lost = 0
         for _ in range(samples):
             seq += 1
-            msg = replace(base, seq=seq)
-            sent[seq] = time.perf_counter()
-            a.publish_state(msg)
-            time.sleep(period)
-        time.sleep(0.2)
+            sent = time.perf_counter()
+            a.publish_state(replace(base, seq=seq))
+            got = arrival(seq, period)
+            if got is None:
+                lost += 1
+                continue
+            latencies.append(1e3 * (got - sent))
+            time.sleep(max(period - (time.perf_counter() - sent), 0.0))
+        if lost:
+            print(f"  bus: {lost} of {samples} states not heard within a period")
     print(f"bus one-way latency at {rate_hz:g} Hz: {percentiles(latencies)}")
 
 
@@ -133,9 +141,15 @@ def main() -> None:
     p.add_argument("--speedup", type=float, default=1.0)
     p.add_argument("--bus-samples", type=int, default=2000)
     p.add_argument("--bus-rate", type=float, default=50.0)
+    p.add_argument(
+        "--realtime-priority", type=int, default=None, metavar="N",
+        help="also fly the agents with --realtime-priority N (a second run)",
+    )
     args = p.parse_args()
     bench_bus(args.bus_samples, args.bus_rate)
-    bench_agents(args.scenario, args.window, args.speedup)
+    bench_agents(args.scenario, args.window, args.speedup, None)
+    if args.realtime_priority:
+        bench_agents(args.scenario, args.window, args.speedup, args.realtime_priority)
 
 
 if __name__ == "__main__":

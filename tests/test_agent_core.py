@@ -176,6 +176,10 @@ def test_cli_refuses_bad_flags(capsys: pytest.CaptureFixture[str], tmp_path: Pat
     bad.write_text('name = "x"\nduration_s = 10.0\ntarget = [0.0, 0.0]\narrival_radius_m = -1.0\n')
     assert main(["--id", "1", *base, "--mission", str(bad)]) == 2
     assert "swarm-agent: --mission" in capsys.readouterr().err
+    assert main(["--id", "1", *base, "--realtime-priority", "100"]) == 2
+    assert "--realtime-priority" in capsys.readouterr().err
+    with pytest.raises(CliError, match="velocity-lag"):
+        config_from_args(parser.parse_args(["--id", "1", *base, "--velocity-lag", "-1"]))
     with pytest.raises(SystemExit):
         main(["--mavlink", "x"])  # --id missing
 
