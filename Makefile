@@ -38,7 +38,9 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_mpc.py
 	$(PY) benchmarks/bench_scenarios.py
 	$(PY) benchmarks/bench_sitl.py
-	$(PY) benchmarks/bench_agent.py
+	$(PY) benchmarks/bench_agent.py --realtime-priority 10
+	$(PY) benchmarks/bench_gcs.py --agent-rates
+	$(PY) benchmarks/bench_live.py --case s1_n5:5 s2_n10:2
 
 clean:
 	rm -rf $(VENV) runs .mypy_cache .pytest_cache .ruff_cache
