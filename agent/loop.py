@@ -28,7 +28,7 @@ from agent import frames, wire
 from agent.bus import Bus, BusSettings
 from agent.guidance.mpc import TrackingMpc
 from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass
-from agent.guidance.setpoint import SetpointShaper
+from agent.guidance.setpoint import SetpointShaper, altitude_hold_climb_rate
 from agent.guidance.tick import Mission, TickResult, agent_tick
 from agent.mavlink_link import (
     Autopilot,
@@ -183,6 +183,13 @@ class OverrideWatch:
             self.seen_guided = True
             return False
         return self.seen_guided
+
+
+ENDED_FROM: dict[str, tuple[wire.AgentStatus, ...]] = {
+    "hold": ("guiding", "arrived", "ready"),
+    "abort": ("guiding", "arrived", "ready", "holding"),  # once held, the user may want it home
+}
+"""The statuses in which the GCS's end-of-flight commands are acted on."""
 
 
 def tick_phase_ms(agent_id: int, period_ms: int) -> int:
@@ -398,8 +405,8 @@ class Agent:
             for command in self.bus.take_commands():
                 if command.action == "go":
                     return True
-                if command.action == "abort":
-                    self._abort()
+                if command.action in ("abort", "hold"):
+                    self._end_on(command.action)
                     return False
             self.link.poll(0.05)
             self.link.keep_guided()
@@ -411,10 +418,17 @@ class Agent:
             self.link.poll(0.1)
             self._idle()
 
-    def _abort(self) -> None:
-        action = self.config.abort_action
-        log.warning("agent %d: abort from the GCS: %s", self.config.agent_id, action)
-        self.status = "aborted"
+    def _end_on(self, command: wire.CommandAction) -> None:
+        """The GCS ended the flight: "hold" (the mission is over) holds where the vehicle is;
+        "abort" flies the configured abort action."""
+        if command == "hold":
+            action: wire.AbortAction = "hold"
+            log.info("agent %d: mission over; holding", self.config.agent_id)
+            self.status = "holding"
+        else:
+            action = self.config.abort_action
+            log.warning("agent %d: abort from the GCS: %s", self.config.agent_id, action)
+            self.status = "aborted"
         try:
             if action == "rtl":
                 self.link.return_to_launch(10.0, self._idle)
@@ -423,7 +437,7 @@ class Agent:
             else:
                 self.link.hold(10.0, self._idle)
         except LinkError as exc:
-            log.error("agent %d: abort action failed: %s", self.config.agent_id, exc)
+            log.error("agent %d: %s failed: %s", self.config.agent_id, action, exc)
 
     def guide(self) -> None:
         """Tick on vehicle time until stopped (arrival and abort keep the agent publishing)."""
@@ -447,8 +461,8 @@ class Agent:
             link.poll(0.05)
             self.bus.pump()
             for command in self.bus.take_commands():
-                if command.action == "abort" and self.status in ("guiding", "arrived", "ready"):
-                    self._abort()
+                if self.status in ENDED_FROM.get(command.action, ()):
+                    self._end_on(command.action)
             if self.status in ("guiding", "failsafe_telemetry") and override.taken(link.heartbeat):
                 # A pilot, the GCS or the autopilot's own failsafe took the vehicle out of
                 # guided mode: it is theirs now, never fought back.
@@ -508,7 +522,10 @@ class Agent:
                 log.info("agent %d: swarm arrived; holding", self.config.agent_id)
                 self.link.hold(5.0, self._idle)
             else:
-                self.link.send_velocity(decision.v_east, decision.v_north, decision.psi_rate)
+                # AMSL, as the autopilot holds it: the tangent plane's "up" sinks with range.
+                mission_alt = self.spec.origin.alt_m + self.spec.altitude_m
+                climb = altitude_hold_climb_rate(mission_alt, own.point.alt_m)
+                self.link.send_velocity(decision.v_east, decision.v_north, decision.psi_rate, climb)
         sent = self.clock()
         tick_ms = 1e3 * (sent - self.link.fix_received_s)
         self.stats.ticks += 1

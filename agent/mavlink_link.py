@@ -542,10 +542,12 @@ class MavlinkLink:
             timeout_s=timeout_s, idle=idle,
         )  # fmt: skip
 
-    def send_velocity(self, v_east: float, v_north: float, psi_rate: float) -> None:
+    def send_velocity(
+        self, v_east: float, v_north: float, psi_rate: float, v_up: float = 0.0
+    ) -> None:
         t = self.fix.time_boot_ms if self.fix is not None else 0
         self._setpoint_sent_ms = t
-        self.send(velocity_setpoint(self.target_system, t, v_east, v_north, psi_rate))
+        self.send(velocity_setpoint(self.target_system, t, v_east, v_north, psi_rate, v_up))
 
     def keep_guided(self) -> None:
         """Call often while in guided mode with nothing to fly. PX4 leaves OFFBOARD without a

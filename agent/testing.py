@@ -229,6 +229,7 @@ def flood(
     wrong types, kinds and versions, spoofed ids, replays of real states and forged far-ahead
     sequence numbers, about `rate_hz` a second. Returns how many were sent."""
     i = 0
+    version = f'"v":{wire.SCHEMA_VERSION}'
     while not stop.is_set():
         i += 1
         k = victims[i % len(victims)]
@@ -240,9 +241,9 @@ def flood(
         elif choice == 1:
             payload = wire.encode_state(real).replace(b'"x":', b'"x":NaN,"q":', 1)
         elif choice == 2:
-            payload = b'{"v":2,"kind":"state","id":"one"}'
+            payload = f'{{{version},"kind":"state","id":"one"}}'.encode()
         elif choice == 3:
-            payload = wire.encode_state(real).replace(b'"v":2', b'"v":7')
+            payload = wire.encode_state(real).replace(version.encode(), b'"v":7')
         elif choice == 4:  # a replay of a real, already delivered state
             payload = wire.encode_state(real)
         elif choice == 5:  # forged far-ahead sequence number and position

@@ -10,7 +10,7 @@ Key expressions (all under `meshswarm/<swarm>/`):
   uav/<id>/state   StateMessage, every tick of agent <id>
   uav/<id>/diag    DiagMessage, every tick of agent <id>
   mission          MissionMessage, republished by the GCS until the swarm flies
-  command          CommandMessage from the GCS (go after ready, abort)
+  command          CommandMessage from the GCS (go after ready; abort; hold at the end)
 """
 
 from __future__ import annotations
@@ -22,8 +22,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final, Literal, get_args
 
-SCHEMA_VERSION: Final = 2
-"""2: diag carries the command (u_V, u_psi) and the velocity setpoint."""
+SCHEMA_VERSION: Final = 3
+"""2: diag carries the command (u_V, u_psi) and the velocity setpoint. 3: command "hold" (the
+mission is over: hold where you are, whatever the abort action) and status "holding"."""
 MAX_PAYLOAD_BYTES: Final = 64 * 1024
 """Larger payloads are refused before parsing, so a flood of huge blobs costs little."""
 
@@ -41,11 +42,11 @@ MAX_LIST: Final = 1024
 """Longest list (neighbours, predicted points, obstacles) accepted in one message."""
 
 AgentStatus = Literal[
-    "waiting_mission", "preflight", "ready", "guiding", "arrived", "overridden", "aborted",
-    "failsafe_telemetry", "stopped",
+    "waiting_mission", "preflight", "ready", "guiding", "arrived", "holding", "overridden",
+    "aborted", "failsafe_telemetry", "stopped",
 ]  # fmt: skip
 AbortAction = Literal["hold", "rtl", "land"]
-CommandAction = Literal["go", "abort"]
+CommandAction = Literal["go", "abort", "hold"]
 
 _SWARM_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _STATE_KEY = re.compile(r"^meshswarm/([A-Za-z0-9_-]{1,64})/uav/(\d{1,3})/state$")
@@ -79,6 +80,10 @@ def diag_key(swarm: str, agent_id: int) -> str:
 
 def all_states_key(swarm: str) -> str:
     return f"meshswarm/{swarm}/uav/*/state"
+
+
+def all_diags_key(swarm: str) -> str:
+    return f"meshswarm/{swarm}/uav/*/diag"
 
 
 def mission_key(swarm: str) -> str:

@@ -9,7 +9,7 @@ and their agents' bus traffic at speed-up 1, and at what CPU? (issue 5)
   loopback tcp endpoints (multicast scouting off).
 - This process runs the GCS's own flight loop, `gcs.live.flight_step` (poll, contact checks,
   topology + metrics + frame per tick, recording), on a `LiveRun` built as `swarm-gcs run`
-  builds it: `MavlinkWatch` over the 50 UDP links, a Bus session, `subscribe_diags` feeding a
+  builds it: `MavlinkWatch` over the 50 UDP links, a Bus session, a `DiagFeed` feeding a
   DiagLog, and `live_recorder` writing a real .rrd. Only the agents are stand-ins.
 
 Drops are counted from sequence numbers: the MAVLink header seq per link (0..255, wrapping; only
@@ -58,13 +58,13 @@ from agent.mavlink_link import STREAMED
 from agent.testing import free_port, read_rss_mb
 from gcs.live import (
     GCS_BUS_ID,
+    DiagFeed,
     DiagLog,
     LiveRun,
     MavlinkWatch,
     flight_step,
     live_recorder,
     packet_header,
-    subscribe_diags,
 )
 from gcs.metrics import RunMetrics
 from gcs.scenario import Scenario, initial_states, load_scenario
@@ -441,7 +441,8 @@ def run_bench(args: argparse.Namespace) -> int:
         stack.callback(bus.close)
         diags = CountingDiagLog()
         diag_seqs = diags.seqs
-        stack.callback(subscribe_diags(bus, swarm, diags).undeclare)
+        feed = DiagFeed(bus, swarm, diags)
+        stack.callback(feed.close)
         gpi_hz = DEFAULT_RATES_HZ[dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT]
         if args.agent_rates:
             agent_rates(fleet.addresses)
@@ -458,6 +459,7 @@ def run_bench(args: argparse.Namespace) -> int:
             bus=bus,
             watch=watch,
             diags=diags,
+            diag_feed=feed,
             recorder=recorder,
             status_out=None,
             metrics=RunMetrics(aircraft_radius=scenario.params.aircraft_radius_m),

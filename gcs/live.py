@@ -89,6 +89,8 @@ CONTACT_CHECK_MS = round(1000.0 * PHYSICS_SUBSTEP_S)
 """Vehicle milliseconds between contact checks at most: the in-process simulator's step."""
 FRESH_DIAGS_MAX = 20_000
 """Diagnostics waiting for the recorder; beyond it the oldest go (nobody is taking them)."""
+DIAG_RING_CAPACITY = 4096
+"""Diagnostics waiting in Zenoh for the loop: 16 s of 50 agents at 5 Hz."""
 
 
 @dataclass
@@ -112,7 +114,7 @@ class Vehicle:
 
 @dataclass
 class DiagLog:
-    """Agents' diagnostics from the bus (filled from Zenoh's thread)."""
+    """Agents' diagnostics from the bus (filled by `DiagFeed.drain`)."""
 
     latest: dict[int, tuple[wire.DiagMessage, float]] = field(default_factory=dict)
     solver_ms: list[float] = field(default_factory=list)
@@ -438,6 +440,8 @@ class LiveRun:
     started_wall: float = 0.0
     reason: str = ""
     stop: StopRequest = field(default_factory=StopRequest)
+    diag_feed: DiagFeed | None = None
+    """Where `diags` is filled from at each pump (None: filled by whoever made the run)."""
     ending: bool = False
     """Set once the run's outcome is decided: polls no longer act on a stop request."""
     agent_heard: dict[int, float] = field(default_factory=dict)
@@ -473,6 +477,8 @@ class LiveRun:
             self.status[state.id] = state.status
         for k, text in self.watch.take_events():
             self.event(text, k)
+        if self.diag_feed is not None:
+            self.diag_feed.drain()
         self._record_diags()
         self._check_alerts(time.monotonic())
         self._print_status(now)
@@ -742,14 +748,14 @@ def run_live(
             recorder.log_mission(mission_geometry(scenario))
             try:
                 try:
-                    launcher, bus, watch = _start(
+                    launcher, bus, watch, feed = _start(
                         stack, scenario, seed, out_dir, speedup, swarm, attach, diags, autopilot
                     )
                 except (RuntimeError, OSError, BusConfigError) as exc:
                     raise _StartError(f"could not start the swarm: {exc}") from exc
                 run = LiveRun(
                     scenario, launcher, bus, watch, diags, recorder, status_out, metrics,
-                    stop=stop,
+                    stop=stop, diag_feed=feed,
                 )  # fmt: skip
                 outcome = _fly(run, mission, preflight_timeout_s)
                 reason = run.reason
@@ -786,15 +792,31 @@ def live_recorder(
     )  # fmt: skip
 
 
-def subscribe_diags(bus: Bus, swarm: str, diags: DiagLog) -> zenoh.Subscriber[None]:
-    """Every agent's diagnostics into `diags`, from Zenoh's thread; undeclare it when done."""
+class DiagFeed:
+    """Every agent's diagnostics, waiting in a Zenoh ring until `drain` decodes them into a
+    DiagLog on the caller's thread. A Python callback would run on Zenoh's receiving thread and
+    contend for the GIL with the watch loop; under load Zenoh then drops samples. The ring
+    (Rust, no GIL) holds DIAG_RING_CAPACITY, seconds of 50 agents' diagnostics."""
 
-    def on_diag(sample: zenoh.Sample) -> None:
-        # Monitoring only: a malformed diag is dropped (the agents' filters count theirs).
-        with contextlib.suppress(wire.WireError):
-            diags.add(wire.decode_diag(sample.payload.to_bytes()), time.monotonic())
+    def __init__(self, bus: Bus, swarm: str, diags: DiagLog) -> None:
+        self.diags = diags
+        self._sub = bus.session.declare_subscriber(
+            wire.all_diags_key(swarm), zenoh.handlers.RingChannel(DIAG_RING_CAPACITY)
+        )
 
-    return bus.session.declare_subscriber(f"meshswarm/{swarm}/uav/*/diag", on_diag)
+    def drain(self) -> int:
+        """Decode what waits; returns how many samples were taken."""
+        now = time.monotonic()
+        taken = 0
+        while (sample := self._sub.try_recv()) is not None:
+            taken += 1
+            # Monitoring only: a malformed diag is dropped (the agents' filters count theirs).
+            with contextlib.suppress(wire.WireError):
+                self.diags.add(wire.decode_diag(sample.payload.to_bytes()), now)
+        return taken
+
+    def close(self) -> None:
+        self._sub.undeclare()  # type: ignore[no-untyped-call]
 
 
 def _start(
@@ -807,10 +829,10 @@ def _start(
     attach: Sequence[str],
     diags: DiagLog,
     autopilot: str = "ardupilot",
-) -> tuple[SwarmLauncher, Bus, MavlinkWatch]:
-    """The fleet (unless attached), the GCS's bus session (its diags into `diags`) and its
-    MAVLink watch, each registered on `stack` to be ended. The agents start later, once their
-    vehicles are heard."""
+) -> tuple[SwarmLauncher, Bus, MavlinkWatch, DiagFeed]:
+    """The fleet (unless attached), the GCS's bus session, its feed of the agents'
+    diagnostics (into `diags`) and its MAVLink watch, each registered on `stack` to be ended.
+    The agents start later, once their vehicles are heard."""
     launcher = stack.enter_context(
         SwarmLauncher(
             out_dir, swarm, scenario, speedup, seed, agent_args=("--abort-action", "hold"),
@@ -829,12 +851,13 @@ def _start(
         )
     )
 
-    stack.callback(subscribe_diags(bus, swarm, diags).undeclare)
+    feed = DiagFeed(bus, swarm, diags)
+    stack.callback(feed.close)
     addresses = launcher.addresses
     bus_watched = [k for k in range(1, launcher.n + 1) if k not in addresses]
     watch = MavlinkWatch(addresses, launcher.origin, bus_watched=bus_watched)
     stack.callback(watch.close)
-    return launcher, bus, watch
+    return launcher, bus, watch, feed
 
 
 def _fly(run: LiveRun, mission: bytes, preflight_timeout_s: float) -> Outcome:
@@ -947,19 +970,18 @@ def flight_step(run: LiveRun) -> Outcome | None:
 
 
 def _end(run: LiveRun, outcome: Outcome) -> None:
-    """Record and say how the run ended, then command hold: abort (the agents' abort action is
-    hold) and wait a bounded time for the agents to say so; the launcher then ends every
-    process. An agent that never heard it still holds: SIGTERM makes a flying agent leave its
-    vehicle holding."""
+    """Record and say how the run ended, then end the flight: "hold" after an arrival, "abort"
+    otherwise (the agents' abort action: hold for the vehicles this GCS started), and wait a
+    bounded time for the agents to say so; the launcher then ends every process. An agent that
+    never heard it still holds: SIGTERM makes a flying agent leave its vehicle holding."""
     run.ending = True
     if run.t0_ms is None:  # ended before the go: its events still go on sim_time
         run.start_clock()
     level = "INFO" if outcome == "arrived" else "WARN"
     run.event(f"mission ended: {outcome} ({run.reason})", level=level)
     run.say(f"{run.stamp()} mission ended: {outcome} ({run.reason}); holding every vehicle")
-    run.bus.put_raw(
-        wire.command_key(run.launcher.swarm), wire.encode_command(wire.CommandMessage("abort"))
-    )
+    command = wire.CommandMessage("hold" if outcome == "arrived" else "abort")
+    run.bus.put_raw(wire.command_key(run.launcher.swarm), wire.encode_command(command))
     deadline = time.monotonic() + ABORT_CONFIRM_S
     flying = ("guiding", "arrived", "ready")
     while time.monotonic() < deadline and any(run.status.get(k) in flying for k in run.ids):

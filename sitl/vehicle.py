@@ -438,7 +438,9 @@ class VehicleBase:
             ve, vn, _ = self._towards(snap, sp.position[0], sp.position[1])
             if sp.velocity is not None:
                 ve, vn = ve + sp.velocity[0], vn + sp.velocity[1]
-            alt_t = sp.position[2]
+            # The altitude flown to is the one held after: ArduPilot's position controller
+            # keeps its vertical target when velocity setpoints follow with vz = 0.
+            alt_t = self._alt_hold = sp.position[2]
         elif sp.velocity is not None:
             ve, vn, up = sp.velocity
             ve, vn, ff = dynamics.turned_setpoint(

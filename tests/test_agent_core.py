@@ -12,7 +12,7 @@ import pytest
 
 from agent import frames, wire
 from agent.cli import CliError, build_parser, config_from_args, main
-from agent.guidance.setpoint import SetpointShaper
+from agent.guidance.setpoint import SetpointShaper, altitude_hold_climb_rate
 from agent.loop import Guidance, MissionSpec, OverrideWatch, tick_phase_ms
 from agent.mavlink_link import (
     VELOCITY_YAW_RATE_MASK,
@@ -79,6 +79,14 @@ def test_velocity_setpoint_is_ned_with_clockwise_yaw_rate() -> None:
     assert mask & 0b111 == 0b111 and mask & (0b111 << 3) == 0  # position ignored, velocity used
     assert mask & dialect.POSITION_TARGET_TYPEMASK_YAW_IGNORE
     assert not mask & dialect.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+
+
+def test_altitude_loop_climbs_back_proportionally_within_its_authority() -> None:
+    assert altitude_hold_climb_rate(20.0, 19.6) == pytest.approx(0.2)  # 0.5 /s x 0.4 m
+    assert altitude_hold_climb_rate(20.0, 20.3) == pytest.approx(-0.15)
+    assert altitude_hold_climb_rate(20.0, 10.0) == 1.0  # saturated, up
+    assert altitude_hold_climb_rate(20.0, 35.0) == -1.0
+    assert altitude_hold_climb_rate(20.0, math.nan) == 0.0  # no altitude: hold the climb rate
 
 
 def test_ideal_setpoint_is_the_planned_velocity_one_period_on() -> None:

@@ -15,9 +15,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agent import wire
+from agent import frames, wire
 from agent.bus import Bus, BusSettings
 from agent.loop import MissionSpec
+from agent.mavlink_link import position_hold_setpoint
 from agent.testing import SwarmRun, flood, free_port
 from gcs.scenario import Scenario, load_scenario
 from sitl.mav import dialect
@@ -65,7 +66,13 @@ def test_three_agents_fly_s1_n3_to_arrival_then_abort(tmp_path: Path, scenario: 
         assert all(not d.fallback and sum(d.rejected.values()) == 0 for d in diags.values())
         assert len(run.watch.tick_ms) > 300
         print("tick_ms p99", np.percentile(run.watch.tick_ms, 99))
-        # Abort from the GCS: every agent flies its configured action (land).
+        # The mission over, the GCS says hold: every agent holds, whatever its abort action.
+        hold = wire.encode_command(wire.CommandMessage("hold"))
+        run.observer.put_raw(wire.command_key(run.swarm), hold)
+        run.until(lambda: run.all_status("holding"), 5.0, "hold")
+        run.pump_for(2.0)
+        assert all(p[2] > 15.0 for p in run.watch.positions.values())  # not landing
+        # Then an abort: every agent flies its configured action (land).
         abort = wire.encode_command(wire.CommandMessage("abort"))
         run.observer.put_raw(wire.command_key(run.swarm), abort)
         run.until(lambda: run.all_status("aborted"), 5.0, "abort")
@@ -159,6 +166,13 @@ def test_lone_agent_mission_from_bus_failsafe_and_sigterm_hold(
         hover_from = run.watch.states[1].time_boot_ms
         run.until(lambda: run.watch.states[1].time_boot_ms > hover_from + 3_000, 10.0, "hover")
         assert run.all_status("ready") and run.watch.states[1].speed < 0.5
+        # Another ground station sinks it 6 m below the mission altitude (as a take-off cut
+        # short or baro drift would): once guiding, the altitude loop climbs it back.
+        altitude = scenario.geo.altitude_m
+        x, y, _ = run.watch.positions[1]
+        low = frames.enu_to_geodetic(x, y, altitude - 6.0, run.origin)
+        run.truth[1].send(position_hold_setpoint(1, 0, low))
+        run.until(lambda: run.watch.positions[1][2] < altitude - 5.5, 15.0, "sinking")
         go = wire.encode_command(wire.CommandMessage("go"))
 
         def gone() -> bool:
@@ -170,6 +184,7 @@ def test_lone_agent_mission_from_bus_failsafe_and_sigterm_hold(
         t0 = run.watch.states[1].time_boot_ms
         run.until(lambda: run.watch.states[1].time_boot_ms > t0 + 10_000, 10.0, "flight")
         assert run.watch.states[1].speed > 2.0
+        assert run.watch.positions[1][2] == pytest.approx(altitude, abs=0.5)
         fleet = run.fleet.proc
         assert fleet is not None
         fleet.send_signal(signal.SIGSTOP)

@@ -130,7 +130,7 @@ def test_hostile_payloads_are_rejected_and_counted(pair: tuple[Bus, Bus]) -> Non
         (key1, b"\x00\x01garbage"),
         (key1, good[: len(good) // 2]),
         (key1, nan),
-        (key1, good.replace(b'"v":2', b'"v":99')),
+        (key1, good.replace(f'"v":{wire.SCHEMA_VERSION}'.encode(), b'"v":99')),
         (key1, wire.encode_state(state(1, 101, x=5e6))),
         (wire.state_key(SWARM, 2), wire.encode_state(state(2, 1))),  # claims b's own id
         (wire.state_key(SWARM, 7), wire.encode_state(state(1, 102))),  # key says 7, body 1

@@ -378,6 +378,9 @@ def test_live_run_arrives_after_the_handshake_and_its_recording_agrees_with_its_
         assert ready and guiding, events
         assert max(ready) <= 0.0 <= min(guiding), (k, ready, guiding)
     assert not [text for _, _, text in events if "before the go" in text]
+    # The mission over, every agent was told to hold (not aborted) and said so.
+    for k in (1, 2, 3):
+        assert status_times(events, k, "holding") and not status_times(events, k, "aborted")
 
     # Each agent's diagnostics are their own series, one sample per tick of that agent.
     dt = scenario.params.sample_period_s

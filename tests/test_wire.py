@@ -27,6 +27,10 @@ def _raw(doc: dict[str, object]) -> bytes:
     return json.dumps(doc).encode()
 
 
+def _command(action: str, target: int) -> bytes:
+    return _raw({"v": wire.SCHEMA_VERSION, "kind": "command", "action": action, "target": target})
+
+
 def test_state_round_trip() -> None:
     assert wire.decode_state(wire.encode_state(STATE)) == STATE
 
@@ -62,8 +66,10 @@ def test_diag_mission_command_round_trip() -> None:
         params={"k_target": 0.1},
     )  # fmt: skip
     assert wire.decode_mission(wire.encode_mission(mission)) == mission
-    command = wire.CommandMessage("abort", 2)
-    assert wire.decode_command(wire.encode_command(command)) == command
+    actions: tuple[wire.CommandAction, ...] = ("go", "abort", "hold")
+    for action in actions:
+        command = wire.CommandMessage(action, 2)
+        assert wire.decode_command(wire.encode_command(command)) == command
 
 
 def test_encoder_refuses_nan_at_the_sender() -> None:
@@ -84,7 +90,7 @@ def test_encoder_refuses_nan_at_the_sender() -> None:
         (b'{"kind": "state"}', "malformed"),
         (b'{"v": "1", "kind": "state"}', "malformed"),
         (b'{"v": 99, "kind": "state"}', "version"),
-        (b'{"v": 2, "kind": "diag"}', "wrong_kind"),
+        (f'{{"v": {wire.SCHEMA_VERSION}, "kind": "diag"}}'.encode(), "wrong_kind"),
     ],
 )
 def test_state_refuses_garbage(payload: bytes, reason: str) -> None:
@@ -176,9 +182,9 @@ def test_mission_and_command_refusals() -> None:
         with pytest.raises(wire.WireError):
             wire.decode_mission(_raw(bad))
     with pytest.raises(wire.WireError):
-        wire.decode_command(b'{"v":2,"kind":"command","action":"selfdestruct","target":0}')
+        wire.decode_command(_command("selfdestruct", 0))
     with pytest.raises(wire.WireError):
-        wire.decode_command(b'{"v":2,"kind":"command","action":"abort","target":999}')
+        wire.decode_command(_command("abort", 999))
 
 
 def test_keys() -> None:

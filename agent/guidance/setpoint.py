@@ -3,6 +3,8 @@ Shared by the agent process and the in-process simulator's SITL vehicle."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -51,3 +53,27 @@ class SetpointShaper:
             setpoint *= self.speed_max / speed
         self._last = setpoint
         return float(setpoint[0]), float(setpoint[1])
+
+
+ALTITUDE_GAIN_PER_S = 0.5
+"""Climb rate per metre of altitude error: a 1 m error is closed with a 2 s time constant."""
+CLIMB_LIMIT_MPS = 1.0
+"""The altitude loop's authority: gentle next to the horizontal guidance's 5 m/s."""
+
+
+def altitude_hold_climb_rate(
+    target_alt_m: float,
+    alt_m: float,
+    gain_per_s: float = ALTITUDE_GAIN_PER_S,
+    limit_mps: float = CLIMB_LIMIT_MPS,
+) -> float:
+    """Climb rate (up, m/s) that brings the vehicle back to the mission altitude.
+
+    The paper's guidance is planar: the altitude is held. A velocity setpoint with a zero
+    vertical component only holds the climb rate, so baro drift, wind and a take-off that
+    stopped short would stay uncorrected; this proportional loop closes it. A non-finite
+    altitude gives 0 (hold the climb rate, as before)."""
+    error = target_alt_m - alt_m
+    if not math.isfinite(error):
+        return 0.0
+    return min(max(gain_per_s * error, -limit_mps), limit_mps)
