@@ -111,6 +111,13 @@ def build_parser() -> argparse.ArgumentParser:
         "0: an ideal vehicle, as the in-process simulator flies)",
     )  # fmt: skip
     p.add_argument(
+        "--actuation-delay", type=float, default=None, metavar="S",
+        help="seconds from a position measured to the setpoint computed from it acting on the "
+        "vehicle (telemetry latency, the link, the autopilot's loop); the MPC starts from the "
+        "state predicted that far ahead (default: the mission's actuation_delay_s, 0 in the "
+        "shipped scenarios; at most 2)",
+    )  # fmt: skip
+    p.add_argument(
         "--realtime-priority", type=int, default=None, metavar="N",
         help="run the guidance loop's thread round-robin real-time at priority N (1-99), as "
         "a companion computer set up for control does; needs CAP_SYS_NICE (refused: a warning, "
@@ -126,9 +133,9 @@ def _positive(value: float, flag: str) -> float:
     return value
 
 
-def _velocity_lag(value: float) -> float:
-    if not (math.isfinite(value) and 0.0 <= value <= 5.0):
-        raise CliError(f"--velocity-lag must lie within [0, 5] s, got {value}")
+def _seconds_within(value: float, flag: str, most: float) -> float:
+    if not (math.isfinite(value) and 0.0 <= value <= most):
+        raise CliError(f"{flag} must lie within [0, {most:g}] s, got {value}")
     return value
 
 
@@ -180,7 +187,12 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         peer_drop_s=drop,
         stream_rate_hz=args.stream_rate,
         preflight_timeout_s=_positive(args.preflight_timeout, "--preflight-timeout"),
-        velocity_lag_s=_velocity_lag(args.velocity_lag),
+        velocity_lag_s=_seconds_within(args.velocity_lag, "--velocity-lag", 5.0),
+        actuation_delay_s=(
+            None
+            if args.actuation_delay is None
+            else _seconds_within(args.actuation_delay, "--actuation-delay", 2.0)
+        ),
         wait_go=args.wait_go or mission is None,
     )
 

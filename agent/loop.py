@@ -232,6 +232,9 @@ class AgentConfig:
     velocity_lag_s: float | None = None
     """Time constant of this vehicle's velocity loop, for the MPC's model (replaces the
     mission's `velocity_lag_s`); None: the mission's value."""
+    actuation_delay_s: float | None = None
+    """Delay from a state measured to its setpoint acting, which the MPC predicts over
+    (replaces the mission's `actuation_delay_s`); None: the mission's value."""
     mission_timeout_s: float = math.inf
     """Wall seconds to wait for a mission on the bus."""
     wait_go: bool = False
@@ -444,9 +447,13 @@ class Agent:
         assert self.spec is not None
         cfg, link = self.config, self.link
         spec = self.spec
-        if cfg.velocity_lag_s is not None:
-            params = dataclasses.replace(spec.params, velocity_lag_s=cfg.velocity_lag_s)
-            spec = dataclasses.replace(spec, params=params)
+        # This vehicle's own response, where given, replaces the mission's.
+        params = dataclasses.replace(
+            spec.params,
+            velocity_lag_s=_given_or(cfg.velocity_lag_s, spec.params.velocity_lag_s),
+            actuation_delay_s=_given_or(cfg.actuation_delay_s, spec.params.actuation_delay_s),
+        )
+        spec = dataclasses.replace(spec, params=params)
         self.guidance = Guidance(cfg.agent_id, spec)
         period_ms = round(self.spec.params.sample_period_s * 1000)
         next_tick_ms: int | None = None
@@ -601,6 +608,10 @@ class Agent:
             return 1
         finally:
             self.shutdown()
+
+
+def _given_or(value: float | None, default: float) -> float:
+    return default if value is None else value
 
 
 def _finite_pair(a: float, b: float, bound: float) -> tuple[float, float]:

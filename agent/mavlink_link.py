@@ -29,6 +29,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as _dialect
 
 from agent import frames
+from agent.guidance.geometry import COURSE_MIN_SPEED_MPS
 
 log = logging.getLogger(__name__)
 
@@ -60,8 +61,6 @@ POSITION_ONLY_MASK = (
     | dialect.POSITION_TARGET_TYPEMASK_YAW_IGNORE
     | dialect.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 )
-COURSE_MIN_SPEED_MPS = 0.5
-"""Below this speed the velocity has no reliable direction; the body yaw stands in for psi."""
 
 ACCEPTED = int(dialect.MAV_RESULT_ACCEPTED)
 IN_PROGRESS = int(dialect.MAV_RESULT_IN_PROGRESS)

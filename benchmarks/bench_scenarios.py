@@ -1,13 +1,15 @@
 """Every shipped scenario over 10 seeds in the in-process simulator, against issue 2's bars.
 
     python benchmarks/bench_scenarios.py [--seeds 10] [--jobs 2] [--out runs/bench]
-                                         [--sitl-vehicle LAG DELAY]
+                                         [--sitl-vehicle LAG DELAY [--compensate-delay]]
+                                         [--scenario NAME ...]
 
 Bars: 0 UAV and 0 obstacle collisions, every run arrives, d_mean_final_m within 10 % of d_bar,
 and s2_n10 at least 20 times faster than real time (measured on a run of its own, since
 parallel runs share the cores). Writes the per-run summaries to OUT/scenarios.json.
 With --sitl-vehicle every run flies the built-in SITL's vehicle instead of the ideal one, the MPC
-modelling a velocity lag LAG s, each setpoint acting DELAY s late (a live run's conditions).
+modelling a velocity lag LAG s, each setpoint acting DELAY s late (a live run's conditions);
+with --compensate-delay the guidance also knows DELAY and predicts ahead over it.
 """
 
 from __future__ import annotations
@@ -22,11 +24,11 @@ from gcs.scenario import load_scenario, on_sitl_vehicle, shipped_scenarios
 from gcs.sim import simulate
 
 
-def fly(job: tuple[Path, int, tuple[float, float] | None]) -> dict[str, Any]:
-    path, seed, sitl_vehicle = job
+def fly(job: tuple[Path, int, tuple[float, float] | None, bool]) -> dict[str, Any]:
+    path, seed, sitl_vehicle, compensate = job
     scenario = load_scenario(path)
     if sitl_vehicle is not None:
-        scenario = on_sitl_vehicle(scenario, *sitl_vehicle)
+        scenario = on_sitl_vehicle(scenario, *sitl_vehicle, compensate_delay=compensate)
     return simulate(scenario, seed).summary
 
 
@@ -36,9 +38,17 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", default="runs/bench")
     parser.add_argument("--sitl-vehicle", type=float, nargs=2, metavar=("LAG", "DELAY"))
+    parser.add_argument(
+        "--compensate-delay", action="store_true",
+        help="with --sitl-vehicle: the guidance predicts ahead over DELAY (actuation_delay_s)",
+    )  # fmt: skip
+    parser.add_argument("--scenario", action="append", help="only these (names); default all")
     args = parser.parse_args()
     sitl = tuple(args.sitl_vehicle) if args.sitl_vehicle else None
-    jobs = [(path, seed, sitl) for path in shipped_scenarios() for seed in range(args.seeds)]
+    paths = [p for p in shipped_scenarios() if not args.scenario or p.stem in args.scenario]
+    jobs = [
+        (path, seed, sitl, args.compensate_delay) for path in paths for seed in range(args.seeds)
+    ]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         runs = list(pool.map(fly, jobs))
     print(
@@ -47,7 +57,7 @@ def main() -> None:
         f"{'slack':>6s} {'fallbk':>6s}"
     )
     failures = []
-    for path in shipped_scenarios():
+    for path in paths:
         name = path.stem
         rows = [r for r in runs if r["scenario"] == name]
         d_bar = load_scenario(path).params.desired_distance_m

@@ -12,7 +12,7 @@ import pytest
 
 from agent import frames, wire
 from agent.cli import CliError, build_parser, config_from_args, main
-from agent.guidance.setpoint import SetpointShaper, altitude_hold_climb_rate
+from agent.guidance.setpoint import SetpointShaper, altitude_hold_climb_rate, state_after_delay
 from agent.loop import Guidance, MissionSpec, OverrideWatch, tick_phase_ms
 from agent.mavlink_link import (
     VELOCITY_YAW_RATE_MASK,
@@ -87,6 +87,24 @@ def test_altitude_loop_climbs_back_proportionally_within_its_authority() -> None
     assert altitude_hold_climb_rate(20.0, 10.0) == 1.0  # saturated, up
     assert altitude_hold_climb_rate(20.0, 35.0) == -1.0
     assert altitude_hold_climb_rate(20.0, math.nan) == 0.0  # no altitude: hold the climb rate
+
+
+def test_state_after_delay_follows_the_setpoint_in_force_through_the_lag() -> None:
+    p0, v0, w0 = np.array([10.0, 20.0]), np.array([4.0, 0.0]), np.array([0.0, 4.0])
+    same = state_after_delay(p0, v0, w0, 0.5, 0.0)
+    assert same[0] is p0 and same[1] is v0  # no delay: the measurement itself
+    p_ideal, v_ideal = state_after_delay(p0, v0, None, 0.5, 0.2)  # no setpoint known
+    np.testing.assert_allclose(p_ideal, [10.8, 20.0])
+    np.testing.assert_allclose(v_ideal, v0)
+    # Integrate v' = (w0 - v) / 0.5 finely: the closed form agrees.
+    p, v, h = p0.copy(), v0.copy(), 1e-5
+    for _ in range(round(0.2 / h)):
+        v = v + h * (w0 - v) / 0.5
+        p = p + h * v
+    p_lag, v_lag = state_after_delay(p0, v0, w0, 0.5, 0.2)
+    np.testing.assert_allclose(v_lag, v, atol=1e-4)
+    np.testing.assert_allclose(p_lag, p, atol=1e-4)
+    assert v_lag[1] > 0.0 and v_lag[0] < 4.0  # turning towards the setpoint, not there yet
 
 
 def test_ideal_setpoint_is_the_planned_velocity_one_period_on() -> None:
@@ -188,6 +206,9 @@ def test_cli_refuses_bad_flags(capsys: pytest.CaptureFixture[str], tmp_path: Pat
     assert "--realtime-priority" in capsys.readouterr().err
     with pytest.raises(CliError, match="velocity-lag"):
         config_from_args(parser.parse_args(["--id", "1", *base, "--velocity-lag", "-1"]))
+    for delay in ("-0.1", "nan", "3"):
+        with pytest.raises(CliError, match="actuation-delay"):
+            config_from_args(parser.parse_args(["--id", "1", *base, "--actuation-delay", delay]))
     with pytest.raises(SystemExit):
         main(["--mavlink", "x"])  # --id missing
 
@@ -203,6 +224,9 @@ def test_cli_builds_config() -> None:
     assert config.mission is not None and config.mission.name == "s1_n3"
     assert config.bus.connect == ("tcp/127.0.0.1:7002",)
     assert config.abort_action == "rtl"
+    assert config.actuation_delay_s is None  # the mission's value
+    delayed = config_from_args(build_parser().parse_args([*args_base, "--actuation-delay", "0.1"]))
+    assert delayed.actuation_delay_s == pytest.approx(0.1)
     assert not config.wait_go  # a mission file starts at once
     assert config_from_args(build_parser().parse_args([*args_base, "--wait-go"])).wait_go
     assert config_from_args(build_parser().parse_args(args_base[:4])).wait_go  # bus mission

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from agent.guidance.params import ConfigError
-from gcs.scenario import SimOptions, load_scenario
+from gcs.scenario import SimOptions, load_scenario, on_sitl_vehicle
 from gcs.sim import simulate
 from sitl.dynamics import Gains
 from sitl.model import VehicleLimits
@@ -68,3 +68,19 @@ def test_lagging_vehicle_flies_s1_n3_safely_with_the_lag_in_the_mpc() -> None:
     assert summary["arrived"]
     assert summary["collisions_uav"] == 0 and summary["collisions_obstacle"] == 0
     assert summary["min_obstacle_clearance_m"] > 0.0
+
+
+@pytest.mark.slow
+def test_predicting_over_the_actuation_delay_keeps_a_slow_link_out_of_the_obstacles() -> None:
+    """Seed 1 of s1_n3 with 0.4 s from measurement to setpoint (two periods: a slow radio
+    link): guidance on the measured state touches an obstacle; guidance that starts from the
+    state predicted over the delay (actuation_delay_s) clears it by a margin."""
+    scenario = load_scenario(ROOT / "configs/scenarios/s1_n3.toml")
+    late = simulate(on_sitl_vehicle(scenario, Gains().tau_speed_s, 0.4), 1).summary
+    assert late["collisions_obstacle"] > 0
+    compensated = on_sitl_vehicle(scenario, Gains().tau_speed_s, 0.4, compensate_delay=True)
+    assert compensated.params.actuation_delay_s == 0.4
+    summary = simulate(compensated, 1).summary
+    assert summary["arrived"]
+    assert summary["collisions_uav"] == 0 and summary["collisions_obstacle"] == 0
+    assert summary["min_obstacle_clearance_m"] > 0.5

@@ -7,6 +7,10 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
+COURSE_MIN_SPEED_MPS = 0.5
+"""Below this speed a velocity has no reliable direction: the heading (psi) comes from
+elsewhere (the body yaw, or the last measured course)."""
+
 
 def wrap_angle(angle: FloatArray | float) -> FloatArray:
     """Wrap angles into [-pi, pi)."""

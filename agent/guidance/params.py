@@ -85,6 +85,11 @@ class GuidanceParams:
     """Time constant of the vehicle's velocity loop (first order) that the MPC predicts with:
     the moves become accelerations of the velocity setpoint, which the vehicle follows with
     this lag. 0 is the paper's ideal flight control (eq. 13: the acceleration is flown)."""
+    actuation_delay_s: float = 0.0
+    """Delay from a state measured to the setpoint computed from it taking effect (telemetry
+    latency, the link to the autopilot, its loop). The MPC starts from the state predicted that
+    far ahead: its own through the velocity-lag model under the setpoint in force (exact up to
+    one sample period), the others' at constant velocity. 0: no compensation (the paper)."""
     collision_slack_weight: float = 2.0e4
     """Linear penalty per metre of violated collision line r1 (exact-penalty slack)."""
     lookahead_slack_weight: float = 2.0e2
@@ -130,6 +135,7 @@ class GuidanceParams:
             "slack_quadratic_weight",
             "ahead_blend_deg",
             "velocity_lag_s",
+            "actuation_delay_s",
         )
         for name in non_negative:
             _require(getattr(self, name) >= 0.0, name, "must not be negative")
@@ -163,6 +169,7 @@ class GuidanceParams:
             "must lie within (0, 180]",
         )
         _require(self.max_threats >= 1, "max_threats", "must be at least 1")
+        _require(self.actuation_delay_s <= 2.0, "actuation_delay_s", "must be at most 2 s")
         _require(self.ahead_blend_deg <= 90.0, "ahead_blend_deg", "must be at most 90")
         _require(self.solver_max_iter >= 10, "solver_max_iter", "must be at least 10")
         _require(all(w > 0 for w in self.q_weights), "q_weights", "must all be positive")

@@ -77,3 +77,24 @@ def altitude_hold_climb_rate(
     if not math.isfinite(error):
         return 0.0
     return min(max(gain_per_s * error, -limit_mps), limit_mps)
+
+
+def state_after_delay(
+    position: FloatArray,
+    velocity: FloatArray,
+    setpoint: FloatArray | None,
+    lag_s: float,
+    delay_s: float,
+) -> tuple[FloatArray, FloatArray]:
+    """Position and velocity (2,) delay_s from now, when a setpoint sent now takes effect.
+
+    Until then the vehicle follows the setpoint in force through its velocity loop,
+    v' = (w - v) / lag, solved exactly; an ideal vehicle (lag 0, or no setpoint known) keeps
+    its velocity. Exact while delay_s is at most one period (one setpoint in the pipe)."""
+    if delay_s <= 0.0:
+        return position, velocity
+    if setpoint is None or lag_s <= 0.0:
+        return position + velocity * delay_s, velocity
+    decay = math.exp(-delay_s / lag_s)
+    gap = velocity - setpoint
+    return position + setpoint * delay_s + gap * lag_s * (1.0 - decay), setpoint + gap * decay

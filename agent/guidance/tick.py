@@ -11,9 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.guidance.geometry import heading_vector
+from agent.guidance.geometry import COURSE_MIN_SPEED_MPS, heading_vector
 from agent.guidance.mpc import MpcSolution, TrackingMpc, output_postprocessing
 from agent.guidance.saa import Topology, swarm_topology
+from agent.guidance.setpoint import state_after_delay
 from agent.guidance.sga import GuidanceDemand, guidance_demand, reference_trajectory
 from agent.guidance.threats import Threat, threat_set
 
@@ -71,17 +72,30 @@ def agent_tick(
     params = mpc.params
     if topology is None:
         topology = swarm_topology(positions, mission.obstacles)
-    own_position = positions[own_row]
     speed, heading = float(speeds[own_row]), float(headings[own_row])
     velocities = speeds[:, None] * heading_vector(headings)
+    # Guidance acts when its setpoint does: every position actuation_delay_s on (who sees whom
+    # changes slowly; the topology stays the one measured).
+    delay = params.actuation_delay_s
+    ahead = positions + velocities * delay if delay > 0.0 else positions
+    if delay > 0.0:
+        own_ahead, own_velocity = state_after_delay(
+            positions[own_row], velocities[own_row], setpoint_velocity, params.velocity_lag_s,
+            delay,
+        )  # fmt: skip
+        ahead[own_row] = own_ahead
+        speed = float(np.hypot(*own_velocity))
+        if speed >= COURSE_MIN_SPEED_MPS:
+            heading = float(np.arctan2(own_velocity[1], own_velocity[0]))
+    own_position = ahead[own_row]
 
     neighbours = topology.visible_neighbours(own_row)
-    demand = guidance_demand(own_position, heading, positions[neighbours], mission.target, params)
+    demand = guidance_demand(own_position, heading, ahead[neighbours], mission.target, params)
     reference = reference_trajectory(own_position, demand, params)
 
     others = np.arange(positions.shape[0]) != own_row
     threats = threat_set(
-        own_position, positions[others], velocities[others], mission.obstacles, params
+        own_position, ahead[others], velocities[others], mission.obstacles, params
     )
     solution = mpc.solve(
         own_position, speed, heading, reference, demand.heading, threats, setpoint_velocity
