@@ -190,7 +190,7 @@ class OsqpBackend:
             eps_abs=params.solver_eps,
             eps_rel=params.solver_eps,
             max_iter=params.solver_max_iter,
-            polishing=False,
+            polishing=True,  # exact on the active set found: fewer iterations for the same answer
             warm_starting=True,
             adaptive_rho=True,
         )

@@ -104,8 +104,9 @@ class GuidanceParams:
     bound."""
     solver_max_iter: int = 4000
     """Iteration cap of the QP solver."""
-    solver_eps: float = 1e-4
-    """Absolute and relative tolerance of the QP solver."""
+    solver_eps: float = 1e-3
+    """OSQP's absolute and relative tolerance. Its polish step then solves the equality system
+    of the active set ADMM found, exactly: a looser stop costs fewer iterations, not accuracy."""
 
     def __post_init__(self) -> None:
         positive = (
