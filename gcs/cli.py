@@ -234,6 +234,30 @@ def cmd_packing(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_certs(args: argparse.Namespace) -> int:
+    from gcs.certs import make_swarm_certificates
+
+    if not 0 <= args.agents <= wire.MAX_AGENT_ID:
+        raise ConfigError(f"--agents must lie within [0, {wire.MAX_AGENT_ID}], got {args.agents}")
+    members = ["gcs", *(f"agent-{k}" for k in range(1, args.agents + 1)), *args.member]
+    try:
+        configs = make_swarm_certificates(
+            Path(args.out_dir), members, valid_days=args.days, hosts=args.hosts,
+            overwrite=args.overwrite, verify_name_on_connect=not args.no_verify_name,
+        )  # fmt: skip
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    for name, config in configs.items():
+        print(f"{name}: {config}")
+    out = Path(args.out_dir).resolve()
+    print(
+        f"swarm CA: {out / 'ca.pem'} (keep {out / 'ca-key.pem'} off the vehicles)\n"
+        "each member: --zenoh-config <its .json5> with tls/HOST:PORT endpoints, e.g. "
+        "swarm-agent --id 1 ... --zenoh-config agent-1.json5 --zenoh-listen tls/0.0.0.0:7447"
+    )
+    return EXIT_OK
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from gcs.live import run_live
     from gcs.recorder import SinkFactory, check_viewer_url, viewer_sinks
@@ -341,6 +365,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     packing.add_argument("--out", default="runs/packing", help="output directory")
     packing.set_defaults(handler=cmd_packing)
+
+    certs = sub.add_parser(
+        "certs", help="a swarm CA and per-member certificates for mutual TLS on the bus"
+    )
+    certs.add_argument("out_dir", metavar="DIR", help="directory to write them into")
+    certs.add_argument(
+        "--agents", type=int, default=0, metavar="N", help="members agent-1 .. agent-N"
+    )
+    certs.add_argument(
+        "--member", action="append", default=[], metavar="NAME",
+        help="a further member (repeatable); gcs is always one",
+    )  # fmt: skip
+    certs.add_argument(
+        "--hosts", nargs="+", default=["localhost", "127.0.0.1"], metavar="HOST",
+        help="names and addresses members are reached at (subject alternative names)",
+    )  # fmt: skip
+    certs.add_argument("--days", type=int, default=365, help="validity (default 365)")
+    certs.add_argument("--overwrite", action="store_true", help="replace an existing CA")
+    certs.add_argument(
+        "--no-verify-name", action="store_true",
+        help="do not check that a listener's certificate names the address dialled (for "
+        "addresses not known in advance; the CA signature still keeps outsiders off)",
+    )  # fmt: skip
+    certs.set_defaults(handler=cmd_certs)
 
     run = sub.add_parser("run", help="fly a scenario live: sitl-fleet + swarm-agent processes")
     run.add_argument("scenario", help="scenario TOML file (see configs/scenarios/)")

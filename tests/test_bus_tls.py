@@ -1,0 +1,228 @@
+"""Bus authentication: Zenoh mutual TLS with certificates from `gcs.certs`, real sessions on
+loopback (tls endpoints on free ports, multicast scouting off). Members of one CA exchange
+states; sessions with another CA's certificate, with no certificate or with no TLS at all do not
+get through, checked over a window in which a member's states keep arriving."""
+
+from __future__ import annotations
+
+import contextlib
+import ipaddress
+import json
+import stat
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from cryptography import x509
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID
+from test_bus import SWARM, exchange, state  # the plain bus tests' helpers
+
+from agent.bus import Bus, BusSettings
+from agent.testing import free_port
+from gcs.certs import make_swarm_certificates, zenoh_tls_config
+from gcs.cli import EXIT_BAD_INPUT, EXIT_OK, main
+
+WARMUP_SEQ_END = 600
+"""`exchange` (deadline 10 s, a put every 20 ms) publishes seq numbers below this; windows start
+here, which is within the bus filter's allowed jump (1000) of anything it sent."""
+WINDOW_S = 3.0
+"""How long outsiders get: Zenoh retries a refused connect at about 0, 0.5 and 2.5 s."""
+PATH_KEYS = (
+    "root_ca_certificate",
+    "listen_private_key",
+    "listen_certificate",
+    "connect_private_key",
+    "connect_certificate",
+)
+
+
+def open_bus(own_id: int, config: Path | None, *, listen: int = 0, connect: int = 0) -> Bus:
+    return Bus(
+        BusSettings(
+            listen=(f"tls/127.0.0.1:{listen}",) if listen else (),
+            connect=(f"tls/127.0.0.1:{connect}",) if connect else (),
+            config_file=config,
+        ),
+        SWARM, own_id, time.monotonic, forget_after_s=5.0,
+    )  # fmt: skip
+
+
+def write_config(path: Path, tls: dict[str, object]) -> Path:
+    path.write_text(json.dumps(tls))
+    return path
+
+
+def heard_during_window(receiver: Bus, senders: list[Bus]) -> dict[int, list[float]]:
+    """Every sender publishes every 50 ms for WINDOW_S; {sender id: receive times (monotonic)}
+    of what the receiver accepted."""
+    heard: dict[int, list[float]] = {}
+    seq = WARMUP_SEQ_END
+    end = time.monotonic() + WINDOW_S
+    while time.monotonic() < end:
+        for sender in senders:
+            sender.publish_state(state(sender.own_id, seq))
+        seq += 1
+        time.sleep(0.05)
+        for msg, at in receiver.take_states():
+            heard.setdefault(msg.id, []).append(at)
+    return heard
+
+
+@pytest.fixture
+def swarm(tmp_path: Path) -> dict[str, Path]:
+    return make_swarm_certificates(tmp_path / "swarm", ["agent-1", "agent-2"])
+
+
+@pytest.fixture
+def listener(swarm: dict[str, Path]) -> Iterator[tuple[Bus, int]]:
+    port = free_port()
+    with open_bus(1, swarm["agent-1"], listen=port) as bus:
+        yield bus, port
+
+
+def test_members_of_one_ca_exchange_states(
+    swarm: dict[str, Path], listener: tuple[Bus, int]
+) -> None:
+    a, port = listener
+    with open_bus(2, swarm["agent-2"], connect=port) as b:
+        assert exchange(b, a, state(2, 0))[0].id == 2
+        assert exchange(a, b, state(1, 0))[0].id == 1
+
+
+def test_outsiders_cannot_join(
+    tmp_path: Path, swarm: dict[str, Path], listener: tuple[Bus, int]
+) -> None:
+    a, port = listener
+    foreign = make_swarm_certificates(tmp_path / "foreign", ["agent-3"])
+    ours, theirs = swarm["agent-1"].parent, foreign["agent-3"].parent
+    # An outsider knows our CA's certificate (it is public) and trusts it, but holds another
+    # CA's certificate, or none: only the listener's own check can stop these two.
+    trusting = write_config(
+        tmp_path / "trusting.json5",
+        zenoh_tls_config(ours / "ca.pem", theirs / "agent-3.pem", theirs / "agent-3-key.pem"),
+    )
+    anonymous = write_config(
+        tmp_path / "anonymous.json5",
+        {"transport": {"link": {"tls": {"root_ca_certificate": str(ours / "ca.pem")}}}},
+    )
+    with contextlib.ExitStack() as stack:
+        member = stack.enter_context(open_bus(2, swarm["agent-2"], connect=port))
+        outsiders = [
+            stack.enter_context(open_bus(own_id, config, connect=port))
+            for own_id, config in ((3, foreign["agent-3"]), (4, trusting), (5, anonymous))
+        ]
+        exchange(member, a, state(2, 0))  # the member's link is up before the window
+        began = time.monotonic()
+        heard = heard_during_window(a, [member, *outsiders])
+        assert set(heard) == {2}, f"outsiders heard: {sorted(set(heard) - {2})}"
+        # The member kept getting through to the end, so the silence above is not a dead bus.
+        assert len(heard[2]) > 0.5 * WINDOW_S / 0.05
+        assert max(heard[2]) > began + WINDOW_S - 0.5
+        # Refused at the handshake: agent-1 has exactly one peer session, the member's.
+        peers = {str(zid) for zid in a.session.info.peers_zid()}
+        assert peers == {str(member.session.info.zid())}
+        assert all(not list(o.session.info.peers_zid()) for o in outsiders)
+
+
+def test_plain_session_cannot_join_a_tls_listener(
+    swarm: dict[str, Path], listener: tuple[Bus, int]
+) -> None:
+    a, port = listener
+    with (
+        open_bus(2, swarm["agent-2"], connect=port) as member,
+        open_bus(6, None, connect=port) as plain,  # default zenoh config, no certificates
+    ):
+        exchange(member, a, state(2, 0))
+        heard = heard_during_window(a, [member, plain])
+        assert set(heard) == {2}
+        assert not list(plain.session.info.peers_zid())
+
+
+def test_name_verification_checks_the_dialled_address(tmp_path: Path) -> None:
+    # Both members' certificates name only 10.0.0.1, yet the listener is dialled at 127.0.0.1:
+    # the one that checks names refuses it, the same certificate without the check gets through.
+    configs = make_swarm_certificates(tmp_path / "s", ["l", "m"], hosts=("10.0.0.1",))
+    tls = json.loads(configs["m"].read_text())["transport"]["link"]["tls"]
+    assert tls["verify_name_on_connect"] is True
+    lax = write_config(
+        tmp_path / "lax.json5",
+        {"transport": {"link": {"tls": tls | {"verify_name_on_connect": False}}}},
+    )
+    port = free_port()
+    with (
+        open_bus(1, configs["l"], listen=port) as a,
+        open_bus(2, lax, connect=port) as lax_member,
+        open_bus(3, configs["m"], connect=port) as strict_member,
+    ):
+        heard = heard_during_window(a, [lax_member, strict_member])
+        assert set(heard) == {2}
+    off = make_swarm_certificates(tmp_path / "off", ["m"], verify_name_on_connect=False)
+    assert (
+        json.loads(off["m"].read_text())["transport"]["link"]["tls"]["verify_name_on_connect"]
+        is False
+    )
+
+
+def test_certificate_files(tmp_path: Path) -> None:
+    out = tmp_path / "certs"
+    members = ["gcs", "agent-1", "agent_2"]
+    configs = make_swarm_certificates(out, members, valid_days=30)
+    assert set(configs) == set(members)
+    ca = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    for key_file in ["ca-key.pem", *(f"{m}-key.pem" for m in members)]:
+        assert stat.S_IMODE((out / key_file).stat().st_mode) == 0o600, key_file
+    for member in members:
+        cert = x509.load_pem_x509_certificate((out / f"{member}.pem").read_bytes())
+        cert.verify_directly_issued_by(ca)  # raises if the CA did not sign it
+        key = cert.public_key()
+        assert isinstance(key, ec.EllipticCurvePublicKey) and key.curve.name == "secp256r1"
+        assert not cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert san.get_values_for_type(x509.IPAddress) == [ipaddress.ip_address("127.0.0.1")]
+        assert san.get_values_for_type(x509.DNSName) == ["localhost"]
+        eku = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+        assert set(eku) == {ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH}
+        assert (cert.not_valid_after_utc - cert.not_valid_before_utc).days in (30, 31)
+        tls = json.loads(configs[member].read_text())["transport"]["link"]["tls"]
+        assert tls["enable_mtls"] is True
+        assert tls["listen_certificate"] == tls["connect_certificate"] == str(out / f"{member}.pem")
+        for k in PATH_KEYS:
+            assert Path(tls[k]).is_absolute() and Path(tls[k]).is_file(), k
+    # Another CA's certificate does not pass as ours.
+    other = make_swarm_certificates(tmp_path / "other", ["x"])
+    foreign = x509.load_pem_x509_certificate((other["x"].parent / "x.pem").read_bytes())
+    with pytest.raises((ValueError, TypeError)):
+        foreign.verify_directly_issued_by(ca)
+
+    for bad in (["a", "a"], ["bad name"], ["a/b"], [""], ["x" * 65], ["ca"], [], "agent-1"):
+        with pytest.raises(ValueError):
+            make_swarm_certificates(tmp_path / "bad", bad)
+    with pytest.raises(ValueError):
+        make_swarm_certificates(tmp_path / "bad", ["a"], hosts=("not a host!",))
+    assert not (tmp_path / "bad").exists()  # refused before writing anything
+    with pytest.raises(ValueError, match="already holds a swarm CA"):
+        make_swarm_certificates(out, ["agent-9"])
+    first_ca = (out / "ca.pem").read_bytes()
+    make_swarm_certificates(out, members, overwrite=True)
+    assert (out / "ca.pem").read_bytes() != first_ca
+    assert stat.S_IMODE((out / "ca-key.pem").stat().st_mode) == 0o600
+
+
+def test_swarm_gcs_certs_writes_a_config_per_member_and_refuses_bad_input(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "pki"
+    assert main(["certs", str(out), "--agents", "2", "--member", "observer"]) == EXIT_OK
+    printed = capsys.readouterr().out
+    for name in ("gcs", "agent-1", "agent-2", "observer"):
+        assert (out / f"{name}.json5").is_file() and f"{name}: " in printed
+    assert not (out / "agent-3.json5").exists()
+    # A second run would replace the CA, orphaning every certificate: refused without --overwrite.
+    assert main(["certs", str(out), "--agents", "1"]) == EXIT_BAD_INPUT
+    assert "overwrite" in capsys.readouterr().err
+    assert main(["certs", str(tmp_path / "x"), "--agents", "-1"]) == EXIT_BAD_INPUT
+    assert main(["certs", str(tmp_path / "y"), "--member", "bad name"]) == EXIT_BAD_INPUT
+    assert not (tmp_path / "y").exists()  # refused before anything was written
