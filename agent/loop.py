@@ -39,6 +39,7 @@ from agent.mavlink_link import (
     OwnState,
     ShutdownError,
     custom_mode,
+    mode_label,
     own_state,
 )
 from agent.peers import PeerTable, PeerView
@@ -308,6 +309,10 @@ class Agent:
             return
         self._seq += 1
         p = own.point
+        beat = self.link.heartbeat
+        mode = (
+            wire.UNKNOWN_MODE if beat is None else mode_label(beat.autopilot, beat.custom_mode)
+        )
         try:
             self.bus.publish_state(
                 wire.StateMessage(
@@ -324,6 +329,8 @@ class Agent:
                     vx=own.vx,
                     vy=own.vy,
                     status=self.status,
+                    mode=mode,
+                    armed=beat is not None and beat.armed,
                 )
             )
         except Exception:  # a closing session must not take the loop down

@@ -126,6 +126,22 @@ def custom_mode(autopilot: Autopilot, mode: FlightMode) -> int:
     return (main << 16) | (sub << 24)
 
 
+_ARDUCOPTER_MODE_NAMES: dict[int, str] = mavutil.mode_mapping_bynumber(
+    dialect.MAV_TYPE_QUADROTOR
+)
+
+
+def mode_label(autopilot: Autopilot | None, number: int) -> str:
+    """The name of a HEARTBEAT custom_mode: ArduPilot Copter's own names, PX4's by meaning
+    (GUIDED for OFFBOARD, HOLD, ...), else the number."""
+    if autopilot is Autopilot.ARDUPILOT and number in _ARDUCOPTER_MODE_NAMES:
+        return _ARDUCOPTER_MODE_NAMES[number]
+    if autopilot is not None:
+        names = {custom_mode(autopilot, m): m.value.upper() for m in FlightMode}
+        return names.get(number, str(number))
+    return str(number)
+
+
 def set_mode_params(autopilot: Autopilot, mode: FlightMode) -> tuple[float, ...]:
     """MAV_CMD_DO_SET_MODE params: base mode flag, custom (main) mode, PX4 sub mode."""
     flag = float(dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)

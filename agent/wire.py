@@ -24,7 +24,10 @@ from typing import Any, Final, Literal, get_args
 
 SCHEMA_VERSION: Final = 3
 """2: diag carries the command (u_V, u_psi) and the velocity setpoint. 3: command "hold" (the
-mission is over: hold where you are, whatever the abort action) and status "holding"."""
+mission is over: hold where you are, whatever the abort action), status "holding", and the
+vehicle's flight mode and armed state in the state."""
+UNKNOWN_MODE: Final = "?"
+MAX_MODE_LEN: Final = 32
 MAX_PAYLOAD_BYTES: Final = 64 * 1024
 """Larger payloads are refused before parsing, so a flood of huge blobs costs little."""
 
@@ -48,8 +51,10 @@ AgentStatus = Literal[
 AbortAction = Literal["hold", "rtl", "land"]
 CommandAction = Literal["go", "abort", "hold"]
 
-_SWARM_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-_STATE_KEY = re.compile(r"^meshswarm/([A-Za-z0-9_-]{1,64})/uav/(\d{1,3})/state$")
+_SWARM_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
+_MODE_NAME = re.compile(r"[A-Za-z0-9_.?-]{1,32}")
+"""A flight mode's name: printed on the GCS's terminal, so no control characters."""
+_STATE_KEY = re.compile(r"meshswarm/([A-Za-z0-9_-]{1,64})/uav/(\d{1,3})/state")
 
 
 class WireError(ValueError):
@@ -65,7 +70,7 @@ class WireError(ValueError):
 
 def check_swarm_name(name: str) -> str:
     """A swarm name is one key-expression chunk: letters, digits, '_' and '-' (1..64)."""
-    if not _SWARM_NAME.match(name):
+    if not _SWARM_NAME.fullmatch(name):
         raise ValueError(f"swarm name {name!r} must be 1-64 of [A-Za-z0-9_-]")
     return name
 
@@ -96,7 +101,7 @@ def command_key(swarm: str) -> str:
 
 def agent_id_of_state_key(key: str) -> int | None:
     """The <id> of a `meshswarm/<swarm>/uav/<id>/state` key, or None if it is not one."""
-    match = _STATE_KEY.match(key)
+    match = _STATE_KEY.fullmatch(key)
     return int(match[2]) if match else None
 
 
@@ -129,6 +134,10 @@ class StateMessage:
     vy: float
     """Mission-frame horizontal velocity, m/s."""
     status: AgentStatus
+    mode: str = UNKNOWN_MODE
+    """The vehicle's flight mode as its heartbeat names it (GUIDED, LOITER, ...; PX4's by
+    meaning), UNKNOWN_MODE before one was heard: a GCS without its own link sees it here."""
+    armed: bool = False
 
 
 @dataclass(frozen=True)
@@ -201,7 +210,8 @@ def encode_state(m: StateMessage) -> bytes:
         {
             "id": m.id, "seq": m.seq, "t": m.time_boot_ms, "x": m.x, "y": m.y,
             "lat": m.lat_deg, "lon": m.lon_deg, "alt": m.alt_m, "V": m.speed,
-            "psi": m.heading, "vx": m.vx, "vy": m.vy, "status": m.status,
+            "psi": m.heading, "vx": m.vx, "vy": m.vy, "status": m.status, "mode": m.mode,
+            "armed": m.armed,
         },
     )  # fmt: skip
 
@@ -339,7 +349,10 @@ def decode_state(payload: bytes | bytearray | memoryview) -> StateMessage:
     """Bytes -> StateMessage; raises WireError(reason) on anything not a valid state."""
     f = _Fields(
         _load(payload, "state"),
-        {"id", "seq", "t", "x", "y", "lat", "lon", "alt", "V", "psi", "vx", "vy", "status"},
+        {
+            "id", "seq", "t", "x", "y", "lat", "lon", "alt", "V", "psi", "vx", "vy", "status",
+            "mode", "armed",
+        },
     )
     speed = f.number("V", 0.0, MAX_SPEED_MPS)
     vx = f.number("vx", -MAX_SPEED_MPS, MAX_SPEED_MPS)
@@ -358,7 +371,15 @@ def decode_state(payload: bytes | bytearray | memoryview) -> StateMessage:
         vx=vx,
         vy=vy,
         status=f.literal("status", get_args(AgentStatus)),
+        mode=_mode_name(f.string("mode", MAX_MODE_LEN)),
+        armed=f.boolean("armed"),
     )
+
+
+def _mode_name(value: str) -> str:
+    if not _MODE_NAME.fullmatch(value):
+        raise WireError("malformed", f"mode {value[:40]!r} is not a flight mode's name")
+    return value
 
 
 def decode_diag(payload: bytes | bytearray | memoryview) -> DiagMessage:

@@ -45,7 +45,7 @@ from agent import frames, wire
 from agent.bus import Bus, BusConfigError, BusSettings
 from agent.guidance.saa import d_mean, swarm_topology
 from agent.loop import MissionSpec
-from agent.mavlink_link import Autopilot, FlightMode, autopilot_of, custom_mode
+from agent.mavlink_link import autopilot_of, mode_label
 from gcs.launch import GCS_SLOT, SwarmLauncher
 from gcs.metrics import RunMetrics, pair_distances, pair_rows
 from gcs.recorder import RunRecorder, SinkFactory, default_blueprint
@@ -53,7 +53,6 @@ from gcs.scenario import Scenario
 from gcs.sim import PHYSICS_SUBSTEP_S, FloatArray, mission_geometry, run_summary
 from gcs.trace import SwarmFrame
 from sitl.mav import MavCodec, Message, dialect
-from sitl.vehicle import Mode as ArduCopterMode
 
 Outcome = Literal["arrived", "aborted", "collision", "lost_vehicle", "timeout", "failed"]
 """How a run ended; "failed": the swarm could not be started (fleet or bus)."""
@@ -163,16 +162,8 @@ def diag_values(diag: wire.DiagMessage) -> dict[str, float]:
 
 
 def mode_name(heartbeat: Message) -> str:
-    """The flight mode a HEARTBEAT reports: ArduPilot Copter's own names, PX4's by meaning
-    (GUIDED for OFFBOARD, HOLD, ...), else the custom-mode number."""
-    autopilot = autopilot_of(heartbeat)
-    number = int(heartbeat.custom_mode)
-    if autopilot is Autopilot.ARDUPILOT and number in {m.value for m in ArduCopterMode}:
-        return ArduCopterMode(number).name
-    if autopilot is not None:
-        names = {custom_mode(autopilot, m): m.value.upper() for m in FlightMode}
-        return names.get(number, str(number))
-    return str(number)
+    """The flight mode a HEARTBEAT reports (see `mode_label`)."""
+    return mode_label(autopilot_of(heartbeat), int(heartbeat.custom_mode))
 
 
 class PacketHeader(NamedTuple):
@@ -329,13 +320,8 @@ class MavlinkWatch:
             return False  # another system on the same link (a GCS, a companion computer)
         v.heard_at = now
         if kind == "HEARTBEAT":
-            mode = mode_name(msg)
             armed = bool(msg.base_mode & dialect.MAV_MODE_FLAG_SAFETY_ARMED)
-            if mode != v.mode:
-                self.events.append((k, f"mode {v.mode} -> {mode}"))
-            if armed != v.armed:
-                self.events.append((k, "armed" if armed else "disarmed"))
-            v.mode, v.armed = mode, armed
+            self._set_mode(v, k, mode_name(msg), armed)
         elif kind == "GLOBAL_POSITION_INT":
             point = frames.GeoPoint(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
             v.xyz = frames.geodetic_to_enu(point, self.origin)
@@ -350,11 +336,20 @@ class MavlinkWatch:
             return True
         return False
 
+    def _set_mode(self, v: Vehicle, k: int, mode: str, armed: bool) -> None:
+        if mode != v.mode:
+            self.events.append((k, f"mode {v.mode} -> {mode}"))
+        if armed != v.armed:
+            self.events.append((k, "armed" if armed else "disarmed"))
+        v.mode, v.armed = mode, armed
+
     def apply_state(self, state: wire.StateMessage, now: float) -> bool:
         """An agent's state, for a vehicle watched through the bus; True if it moved it."""
         v = self.vehicles.get(state.id)
         if v is None or not v.via_bus or state.status == "failsafe_telemetry":
             return False  # not bus-watched, or the agent's own link is down: a stale position
+        if state.mode != wire.UNKNOWN_MODE:  # the agent has heard its vehicle's heartbeat
+            self._set_mode(v, state.id, state.mode, state.armed)
         v.heard_at = now
         v.xyz = (state.x, state.y, state.alt_m - self.origin.alt_m)
         v.speed, v.heading, v.time_boot_ms = state.speed, state.heading, state.time_boot_ms

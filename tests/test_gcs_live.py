@@ -130,6 +130,16 @@ def test_a_bus_watched_vehicle_follows_its_agents_state_until_its_link_fails() -
     assert not watch.apply_state(failed, now=2.0)
     assert v.heard_at == 1.0 and v.xyz[0] == 10.0
     assert not watch.apply_state(wire.StateMessage(**{**state.__dict__, "id": 3}), now=2.0)
+    # Mode and arming come from the agent's state, with the same events as over MAVLink; an
+    # agent that has not heard its vehicle yet ("?") changes neither.
+    assert watch.take_events() == []
+    flying = wire.StateMessage(**{**state.__dict__, "seq": 3, "mode": "GUIDED", "armed": True})
+    assert watch.apply_state(flying, now=3.0)
+    assert (v.mode, v.armed) == ("GUIDED", True)
+    assert watch.take_events() == [(2, "mode ? -> GUIDED"), (2, "armed")]
+    unknown = wire.StateMessage(**{**state.__dict__, "seq": 4, "mode": "?", "armed": False})
+    assert watch.apply_state(unknown, now=4.0)
+    assert (v.mode, v.armed) == ("GUIDED", True) and watch.take_events() == []
     watch.close()
 
 

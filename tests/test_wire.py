@@ -13,7 +13,8 @@ from agent import wire
 
 STATE = wire.StateMessage(
     id=3, seq=42, time_boot_ms=123_456, x=512.25, y=-80.5, lat_deg=40.85, lon_deg=14.27,
-    alt_m=20.0, speed=5.0, heading=1.2, vx=1.8, vy=4.66, status="guiding",
+    alt_m=20.0, speed=5.0, heading=1.2, vx=1.8, vy=4.66, status="guiding", mode="GUIDED",
+    armed=True,
 )  # fmt: skip
 
 
@@ -70,6 +71,18 @@ def test_diag_mission_command_round_trip() -> None:
     for action in actions:
         command = wire.CommandMessage(action, 2)
         assert wire.decode_command(wire.encode_command(command)) == command
+
+
+@pytest.mark.parametrize(
+    "mode, armed",
+    [("\x1b[2J", True), ("GUIDED\n", True), ("", True), ("X" * 33, True), ("GUIDED", 1)],
+    ids=["ansi-escape", "newline", "empty", "too-long", "armed-not-bool"],
+)
+def test_state_refuses_a_mode_the_terminal_should_not_print(mode: str, armed: object) -> None:
+    doc = _doc(wire.encode_state(STATE))
+    doc.update(mode=mode, armed=armed)
+    with pytest.raises(wire.WireError, match="malformed"):
+        wire.decode_state(_raw(doc))
 
 
 def test_encoder_refuses_nan_at_the_sender() -> None:
@@ -196,3 +209,6 @@ def test_keys() -> None:
         wire.check_swarm_name("a/b")
     with pytest.raises(ValueError):
         wire.check_swarm_name("*")
+    with pytest.raises(ValueError):  # "$" alone would let a trailing newline through
+        wire.check_swarm_name("alpha\n")
+    assert wire.agent_id_of_state_key("meshswarm/alpha/uav/7/state\n") is None
