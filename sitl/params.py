@@ -13,6 +13,7 @@ PARAM_VALUE echoes it, which is how the protocol says no.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
@@ -28,6 +29,8 @@ class ParamSpec:
     high: float
     doc: str
     read_only: bool = False
+    integer: bool = False
+    """A whole number (PX4 sends it as INT32, bit for bit in the float field)."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,10 @@ class ParamTable:
     accel_max: Knob
     climb_max: Knob
     descent_max: Knob
+    bytewise_integers: bool = False
+    """How integer parameters travel in PARAM_VALUE / PARAM_SET's float field: PX4 copies the
+    int32's bytes (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE); False sends every value as
+    a REAL32 number, as ArduPilot's float-cast encoding reads."""
 
     def spec(self, name: str) -> ParamSpec | None:
         return next((s for s in self.specs if s.name == name), None)
@@ -97,7 +104,7 @@ def _px4(limits: VehicleLimits, gains: Gains) -> ParamTable:
     # COM_OBL_RC_ACT 6 (terminate) and 7 (disarm), and NAV_RCL_ACT's terminate and disarm, are
     # not emulated, so they are outside the ranges here.
     specs = (
-        ParamSpec("MAV_SYS_ID", 1, 1, 250, "MAVLink system id (read-only here)", True),
+        ParamSpec("MAV_SYS_ID", 1, 1, 250, "MAVLink system id (read-only here)", True, True),
         ParamSpec("MPC_XY_VEL_MAX", limits.speed_max_mps, 0.2, 50, "max horizontal speed, m/s"),
         ParamSpec("MPC_ACC_HOR", limits.accel_max_mps2, 0.5, 50, "max horizontal accel, m/s/s"),
         ParamSpec("MPC_Z_VEL_MAX_UP", gains.climb_max_mps, 0.1, 10, "max climb rate, m/s"),
@@ -108,15 +115,16 @@ def _px4(limits: VehicleLimits, gains: Gains) -> ParamTable:
         ParamSpec("RTL_RETURN_ALT", 60, 0, 1000, "RTL return altitude above home, m"),
         ParamSpec("COM_OF_LOSS_T", 1.0, 0, 60, "offboard setpoint loss timeout, s"),
         ParamSpec("COM_OBL_RC_ACT", 0, 0, 5, "offboard loss: 0-2 manual (no RC: NAV_RCL_ACT) "
-                  "3 return 4 land 5 hold"),
-        ParamSpec("NAV_RCL_ACT", 2, 1, 3, "manual control loss: 1 hold 2 return 3 land"),
+                  "3 return 4 land 5 hold", integer=True),
+        ParamSpec("NAV_RCL_ACT", 2, 1, 3, "manual control loss: 1 hold 2 return 3 land",
+                  integer=True),
         ParamSpec("COM_DISARM_LAND", 2.0, -1, 20, "auto-disarm after landing, s; <= 0 off"),
         ParamSpec("COM_DISARM_PRFLT", 10.0, -1, 60, "auto-disarm if no takeoff, s; <= 0 off"),
     )  # fmt: skip
     return ParamTable(
         specs + _sim_specs(limits, gains), "MAV_SYS_ID",
         Knob("MPC_XY_VEL_MAX"), Knob("MPC_ACC_HOR"),
-        Knob("MPC_Z_VEL_MAX_UP"), Knob("MPC_Z_VEL_MAX_DN"),
+        Knob("MPC_Z_VEL_MAX_UP"), Knob("MPC_Z_VEL_MAX_DN"), bytewise_integers=True,
     )  # fmt: skip
 
 
@@ -128,6 +136,28 @@ SPECS: tuple[ParamSpec, ...] = ARDUPILOT.specs
 
 class ParamError(ValueError):
     """A parameter set was refused; the message says why."""
+
+
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
+
+
+def encode_value(table: ParamTable, spec: ParamSpec, value: float) -> tuple[float, int]:
+    """(param_value, param_type) of a PARAM_VALUE for this value."""
+    if spec.integer and table.bytewise_integers:
+        as_float: float = struct.unpack("<f", struct.pack("<i", round(value)))[0]
+        return as_float, MAV_PARAM_TYPE_INT32
+    return value, MAV_PARAM_TYPE_REAL32
+
+
+def decode_value(table: ParamTable, spec: ParamSpec, param_value: float, param_type: int) -> float:
+    """The value a PARAM_SET asks for: with bytewise integers an INT32 set carries the int's
+    bytes; anything else is the number itself (`ParamStore.set` refuses a fraction for an
+    integer)."""
+    if spec.integer and table.bytewise_integers and param_type == MAV_PARAM_TYPE_INT32:
+        value: float = struct.unpack("<i", struct.pack("<f", param_value))[0]
+        return value
+    return param_value
 
 
 class ParamStore:
@@ -174,6 +204,8 @@ class ParamStore:
             raise ParamError(f"{name} is read-only")
         if not math.isfinite(value) or not spec.low <= value <= spec.high:
             raise ParamError(f"{name}={value} outside [{spec.low}, {spec.high}]")
+        if spec.integer and value != round(value):
+            raise ParamError(f"{name} takes whole numbers, got {value}")
         trial = dict(self._values)
         trial[name] = float(value)
         try:

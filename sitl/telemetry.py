@@ -46,11 +46,16 @@ FLIGHT_SW_VERSION = (4 << 24) | (5 << 16) | (0 << 8) | 255  # reported as ArduPi
 PX4_FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0
 CAPABILITIES = (
     dialect.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-    | dialect.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     | dialect.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     | dialect.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | dialect.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
 )
+# How parameter values travel: PX4 copies an integer's bytes into the float field, ArduPilot
+# sends every value as a float number (sitl.params.encode_value).
+PARAM_ENCODING = {
+    dialect.MAV_AUTOPILOT_PX4: dialect.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
+    dialect.MAV_AUTOPILOT_ARDUPILOTMEGA: dialect.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT,
+}
 
 
 @dataclass(frozen=True)
@@ -258,7 +263,7 @@ def position_target_local_ned(status: VehicleStatus, snap: Snapshot, now_s: floa
 
 def autopilot_version(status: VehicleStatus, snap: Snapshot, now_s: float) -> Message:
     return dialect.MAVLink_autopilot_version_message(
-        CAPABILITIES,
+        CAPABILITIES | PARAM_ENCODING.get(status.autopilot, 0),
         status.flight_sw_version,
         0,
         0,

@@ -37,7 +37,15 @@ from agent import frames
 from sitl import dynamics, telemetry
 from sitl.dynamics import Snapshot
 from sitl.mav import Message, dialect
-from sitl.params import ARDUPILOT, PX4, ParamError, ParamStore, ParamTable
+from sitl.params import (
+    ARDUPILOT,
+    PX4,
+    ParamError,
+    ParamStore,
+    ParamTable,
+    decode_value,
+    encode_value,
+)
 
 
 class Mode(IntEnum):
@@ -819,12 +827,11 @@ class VehicleBase:
     def _param_value(self, index: int) -> Message:
         name = self.params.name_at(index)
         assert name is not None
+        spec = self.params.table.spec(name)
+        assert spec is not None
+        value, kind = encode_value(self.params.table, spec, self.params[name])
         return dialect.MAVLink_param_value_message(
-            name.encode("ascii"),
-            self.params[name],
-            dialect.MAV_PARAM_TYPE_REAL32,
-            len(self.params),
-            index,
+            name.encode("ascii"), value, kind, len(self.params), index
         )
 
     def _on_param_request_list(
@@ -849,8 +856,13 @@ class VehicleBase:
         if index is None:
             self.counters["param_unknown"] += 1
             return
+        spec = self.params.table.spec(name)
+        assert spec is not None
         try:
-            self.params.set(name, float(msg.param_value))
+            value = decode_value(
+                self.params.table, spec, float(msg.param_value), int(msg.param_type)
+            )
+            self.params.set(name, value)
         except ParamError as exc:
             self.counters["param_refused"] += 1
             self._say(dialect.MAV_SEVERITY_WARNING, str(exc))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import struct
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -240,12 +241,31 @@ def test_rtl_returns_home_and_lands() -> None:
     assert not vehicle(sim).armed
 
 
+def float_bits(value: int) -> float:
+    """An int32's bytes read as the float a PARAM_SET carries (PX4's bytewise encoding)."""
+    as_float: float = struct.unpack("<f", struct.pack("<i", value))[0]
+    return as_float
+
+
+def int_of(param_value: float) -> int:
+    as_int: int = struct.unpack("<i", struct.pack("<f", param_value))[0]
+    return as_int
+
+
 def test_px4_parameters_and_streams() -> None:
     sim = px4_sim()
     replies = sim.send(C.MAVLink_param_request_read_message(1, 1, b"COM_OF_LOSS_T", -1))
     assert replies[0].param_value == pytest.approx(1.0)
     replies = sim.send(C.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", 7.0, 9))
-    assert replies[0].param_value == 0.0  # disarm on offboard loss is not emulated: refused
+    assert replies[0].param_type == C.MAV_PARAM_TYPE_INT32
+    assert int_of(replies[0].param_value) == 0  # disarm on offboard loss not emulated: refused
+    # An INT32 set carries the int's bytes, as PX4 reads it; a fraction is refused.
+    replies = sim.send(
+        C.MAVLink_param_set_message(1, 1, b"NAV_RCL_ACT", float_bits(3), C.MAV_PARAM_TYPE_INT32)
+    )
+    assert int_of(replies[0].param_value) == 3
+    replies = sim.send(C.MAVLink_param_set_message(1, 1, b"NAV_RCL_ACT", 1.5, 9))
+    assert int_of(replies[0].param_value) == 3
     # PX4 answers SET_MESSAGE_INTERVAL, not the old REQUEST_DATA_STREAM.
     sim.send(C.MAVLink_request_data_stream_message(1, 1, C.MAV_DATA_STREAM_ALL, 50, 1))
     assert sim.ack(C.MAV_CMD_SET_MESSAGE_INTERVAL, C.MAVLINK_MSG_ID_ATTITUDE, 1e5) == ACCEPTED
@@ -329,6 +349,7 @@ async def _fly_px4_with_mavsdk(port: int) -> list[str]:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
+    from mavsdk.asyncio.plugins.param import ParamAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     async def first(stream: Any, predicate: Any) -> Any:
@@ -350,6 +371,12 @@ async def _fly_px4_with_mavsdk(port: int) -> list[str]:
             TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
         )  # fmt: skip
         await first(telemetry.subscribe_position(), lambda p: not math.isnan(p.latitude_deg))
+        # PX4's parameter encoding: integers travel bit for bit, floats as floats.
+        param = ParamAsync(system)
+        assert await param.get_param_int("NAV_RCL_ACT") == 2
+        await param.set_param_int("NAV_RCL_ACT", 3)
+        assert await param.get_param_int("NAV_RCL_ACT") == 3
+        assert await param.get_param_float("COM_OF_LOSS_T") == 1.0
         await action.set_takeoff_altitude(5.0)  # MIS_TAKEOFF_ALT
         await action.arm()
         await action.takeoff()
