@@ -31,6 +31,7 @@ test: lint typecheck pytest
 demo: $(STAMP)
 	$(VENV)/bin/swarm-gcs run configs/scenarios/s1_n5.toml --seed 0 --speedup 3 --out $(DEMO_DIR)
 	$(VENV)/bin/swarm-gcs figures $(DEMO_DIR)
+	$(VENV)/bin/rerun rrd verify $(DEMO_DIR)/run.rrd
 	@echo "demo: summary $(DEMO_DIR)/summary.json, recording $(DEMO_DIR)/run.rrd, figures $(DEMO_DIR)/figures/"
 	@echo "replay: $(VENV)/bin/rerun $(DEMO_DIR)/run.rrd"
 

@@ -27,6 +27,7 @@ import logging
 import math
 import queue
 import socket
+import subprocess
 import sys
 import threading
 import uuid
@@ -832,6 +833,22 @@ def _column_rows(batch: Any, name: str) -> list[NDArray[Any]] | None:
         return None
     col = batch.column(name)
     return [np.asarray(v if v is not None else []) for v in col.to_pylist()]
+
+
+def verify_recording(path: str | Path, timeout_s: float = 120.0) -> str:
+    """The rerun viewer's own check (`rerun rrd verify`) that a recording loads and every chunk,
+    the blueprint's included, is interpreted: what the viewer would do, without a display.
+    Returns its report; raises ValueError with it if the check fails."""
+    cli = Path(sys.executable).with_name("rerun")  # rerun-sdk installs it beside python
+    command = [str(cli) if cli.exists() else "rerun", "rrd", "verify", str(path)]
+    try:
+        done = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise ValueError(f"cannot run {' '.join(command)}: {exc}") from exc
+    report = (done.stdout + done.stderr).strip()
+    if done.returncode != 0:
+        raise ValueError(f"{path}: rerun rrd verify failed ({done.returncode}): {report[-2000:]}")
+    return report
 
 
 def load_run(path: str | Path) -> RunData:

@@ -39,7 +39,7 @@ from gcs.cli import (
 from gcs.launch import free_port, udp_client_address
 from gcs.live import CONTACT_CHECK_MS, DiagLog, LiveRun, MavlinkWatch, packet_header
 from gcs.metrics import RunMetrics, obstacle_clearances
-from gcs.recorder import DIAG_SERIES, RunRecorder, load_run
+from gcs.recorder import DIAG_SERIES, RunRecorder, load_run, verify_recording
 from gcs.scenario import initial_states, load_scenario
 from gcs.sim import mission_geometry
 from sitl.mav import MavCodec, SigningConfig, dialect
@@ -367,6 +367,7 @@ def test_live_run_arrives_after_the_handshake_and_its_recording_agrees_with_its_
     assert result["aggregate"]["runs"] == 1 and result["aggregate"]["all_arrived"]
 
     run = load_run(out / "run.rrd")
+    verify_recording(out / "run.rrd")  # the viewer's own loader takes all of it, blueprint too
     assert list(run.ids) == [1, 2, 3]
     assert run.times.shape[0] > 100
     assert np.isfinite(run.positions).all()  # every vehicle's track, at every tick

@@ -25,6 +25,7 @@ from gcs.recorder import (
     default_blueprint,
     diag_path,
     load_run,
+    verify_recording,
 )
 from gcs.trace import FloatArray, MissionGeometry, SwarmFrame
 
@@ -227,6 +228,12 @@ def test_blueprint_is_saved_with_the_recording(tmp_path: Path) -> None:
     assert len(reader.blueprints()) == 1
     assert isinstance(default_blueprint(), rr.blueprint.Blueprint)
     assert isinstance(default_blueprint(live=True), rr.blueprint.Blueprint)
+    assert "verified without error" in verify_recording(tmp_path / "run.rrd")
+    # The check can fail: a recording cut in the middle of its bytes does not verify.
+    data = (tmp_path / "run.rrd").read_bytes()
+    (tmp_path / "cut.rrd").write_bytes(data[: len(data) // 2] + b"\x00garbage" * 8)
+    with pytest.raises(ValueError, match="verify failed"):
+        verify_recording(tmp_path / "cut.rrd")
 
 
 def test_extra_sinks_receive_the_same_data(tmp_path: Path) -> None:
