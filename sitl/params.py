@@ -118,6 +118,8 @@ def _px4(limits: VehicleLimits, gains: Gains) -> ParamTable:
                   "3 return 4 land 5 hold", integer=True),
         ParamSpec("NAV_RCL_ACT", 2, 1, 3, "manual control loss: 1 hold 2 return 3 land",
                   integer=True),
+        ParamSpec("COM_FAIL_ACT_T", 5.0, 0, 25, "failsafe: hold this long before the action "
+                  "(the pilot may take over), s; 0 act at once"),
         ParamSpec("COM_DISARM_LAND", 2.0, -1, 20, "auto-disarm after landing, s; <= 0 off"),
         ParamSpec("COM_DISARM_PRFLT", 10.0, -1, 60, "auto-disarm if no takeoff, s; <= 0 off"),
     )  # fmt: skip

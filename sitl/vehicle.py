@@ -12,7 +12,8 @@ housekeeping messages. Each personality behaves like its autopilot where a clien
   position modes with MAV_RESULT_FAILED.
 - `Px4Vehicle` (PX4 multicopter): custom_mode = main_mode << 16 | sub_mode << 24
   (px4_custom_mode.h), booting in Hold (AUTO.LOITER); OFFBOARD only while setpoints arrive
-  within COM_OF_LOSS_T, and left for the COM_OBL_RC_ACT failsafe when they stop; NAV_TAKEOFF to
+  within COM_OF_LOSS_T, and left for the COM_OBL_RC_ACT failsafe when they stop (after
+  COM_FAIL_ACT_T in Hold, as PX4 gives a pilot time to take over); NAV_TAKEOFF to
   an AMSL altitude (at least MIS_TAKEOFF_ALT) in AUTO.TAKEOFF, then Hold; auto-disarm
   COM_DISARM_PRFLT after arming without a takeoff and COM_DISARM_LAND after landing; refusals
   acked TEMPORARILY_REJECTED, as PX4's commander does.
@@ -1063,6 +1064,8 @@ class Px4Vehicle(VehicleBase):
     NAN_IS_UNSET = True
     BOOT_MODE = Px4Mode.AUTO_LOITER  # PX4's commander starts in Hold
     mode: Px4Mode
+    _failsafe_pending: tuple[Px4Mode, float] | None = None
+    """The failsafe action waiting out COM_FAIL_ACT_T in Hold, and when it is due."""
 
     def mode_flags(self) -> int:
         f = dialect
@@ -1100,7 +1103,12 @@ class Px4Vehicle(VehicleBase):
 
     def _fly(self, snap: Snapshot, now_s: float) -> CommandRow:
         if self.mode == Px4Mode.OFFBOARD and not self.offboard_signal(now_s):
-            self._offboard_lost(snap)
+            self._offboard_lost(snap, now_s)
+        pending = self._failsafe_pending
+        if pending is not None and now_s >= pending[1]:
+            self._failsafe_pending = None
+            self._say(dialect.MAV_SEVERITY_CRITICAL, f"Failsafe: {pending[0].name}")
+            self._enter(pending[0], snap)
         if self.mode == Px4Mode.AUTO_TAKEOFF:
             return self._takeoff_climb(snap)
         if self.mode == Px4Mode.OFFBOARD and self.setpoint is not None:
@@ -1111,12 +1119,22 @@ class Px4Vehicle(VehicleBase):
             return self._land(snap)
         return self._hold(snap)
 
-    def _offboard_lost(self, snap: Snapshot) -> None:
+    def _offboard_lost(self, snap: Snapshot, now_s: float) -> None:
         action = int(self.params["COM_OBL_RC_ACT"])
         mode = _PX4_OFFBOARD_LOSS.get(action)
         if mode is None:  # a manual mode: no RC here, so the manual-control-loss action
             mode = _PX4_MANUAL_LOSS[int(self.params["NAV_RCL_ACT"])]
         self.counters["offboard_loss_failsafes"] += 1
+        delay = self.params["COM_FAIL_ACT_T"]
+        if delay > 0.0 and mode != Px4Mode.AUTO_LOITER:
+            # PX4 holds first, so a pilot (or the GCS) can take over before the action.
+            self._say(
+                dialect.MAV_SEVERITY_CRITICAL,
+                f"Offboard signal lost: hold, failsafe {mode.name} in {delay:g} s",
+            )
+            self._enter(Px4Mode.AUTO_LOITER, snap)
+            self._failsafe_pending = (mode, now_s + delay)
+            return
         self._say(dialect.MAV_SEVERITY_CRITICAL, f"Offboard signal lost: failsafe {mode.name}")
         self._enter(mode, snap)
 
@@ -1153,6 +1171,7 @@ class Px4Vehicle(VehicleBase):
 
     def _on_entered(self, mode: IntEnum, snap: Snapshot) -> None:
         # The setpoint record stays: it is the offboard signal, whatever the mode.
+        self._failsafe_pending = None  # any mode change (a pilot's) ends a failsafe's hold
         if mode == Px4Mode.AUTO_TAKEOFF:
             self._takeoff_alt = self._takeoff_target(_NAN, snap)
 

@@ -150,12 +150,42 @@ def test_losing_the_stream_for_com_of_loss_t_triggers_the_failsafe(
     assert vehicle(sim).mode == Px4Mode.OFFBOARD
     assert sim.snap().speed == pytest.approx(2.0, abs=0.05)
     sim.run(0.3)
-    assert vehicle(sim).mode == failsafe
+    # PX4 holds for COM_FAIL_ACT_T (5 s) first, so a pilot can take over, then acts.
+    assert vehicle(sim).mode == Px4Mode.AUTO_LOITER
     assert vehicle(sim).counters["offboard_loss_failsafes"] == 1
+    sim.run(4.5)
+    assert sim.last("HEARTBEAT").custom_mode == Px4Mode.AUTO_LOITER
+    assert sim.snap().speed < 0.2  # braked and holding
+    sim.run(1.0)
+    assert vehicle(sim).mode == failsafe
     sim.run(1.0)
     assert sim.last("HEARTBEAT").custom_mode == failsafe
     texts = [m.text for m in sim.telemetry[0] if m.get_type() == "STATUSTEXT"]
     assert any("Offboard signal lost" in t for t in texts)
+
+
+def test_a_mode_change_during_the_failsafe_hold_cancels_the_action() -> None:
+    sim = px4_sim()
+    sim.run(0.5)
+    take_off(sim, 8.0)
+    enter_offboard(sim)
+    hover(sim, 1.0)
+    sim.run(2.0)  # offboard lost: Hold, Return due in 5 s
+    assert vehicle(sim).mode == Px4Mode.AUTO_LOITER
+    assert set_mode(sim, MAIN_AUTO, SUB_LAND) == ACCEPTED
+    sim.run(6.0)
+    assert vehicle(sim).mode == Px4Mode.AUTO_LAND  # the pilot's choice, not the Return
+
+
+def test_without_a_failsafe_delay_the_action_is_at_once() -> None:
+    sim = px4_sim()
+    sim.send(C.MAVLink_param_set_message(1, 1, b"COM_FAIL_ACT_T", 0.0, 9))
+    sim.run(0.5)
+    take_off(sim, 8.0)
+    enter_offboard(sim)
+    hover(sim, 1.0)
+    sim.run(1.2)
+    assert vehicle(sim).mode == Px4Mode.AUTO_RTL
 
 
 def test_takeoff_altitude_is_amsl_at_least_mis_takeoff_alt() -> None:
