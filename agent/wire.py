@@ -27,7 +27,6 @@ SCHEMA_VERSION: Final = 3
 mission is over: hold where you are, whatever the abort action), status "holding", and the
 vehicle's flight mode and armed state in the state."""
 UNKNOWN_MODE: Final = "?"
-MAX_MODE_LEN: Final = 32
 MAX_PAYLOAD_BYTES: Final = 64 * 1024
 """Larger payloads are refused before parsing, so a flood of huge blobs costs little."""
 
@@ -371,15 +370,15 @@ def decode_state(payload: bytes | bytearray | memoryview) -> StateMessage:
         vx=vx,
         vy=vy,
         status=f.literal("status", get_args(AgentStatus)),
-        mode=_mode_name(f.string("mode", MAX_MODE_LEN)),
+        mode=_mode_name(f.string("mode")),
         armed=f.boolean("armed"),
     )
 
 
 def _mode_name(value: str) -> str:
-    if not _MODE_NAME.fullmatch(value):
-        raise WireError("malformed", f"mode {value[:40]!r} is not a flight mode's name")
-    return value
+    """A mode name fit to print, else UNKNOWN_MODE: it is cosmetic, and refusing the whole
+    state for it would take the sender's position from its peers' collision avoidance."""
+    return value if _MODE_NAME.fullmatch(value) else UNKNOWN_MODE
 
 
 def decode_diag(payload: bytes | bytearray | memoryview) -> DiagMessage:

@@ -90,9 +90,13 @@ def _check_members(members: Sequence[str]) -> list[str]:
             raise ValueError(f"member name {name!r} must be 1 to 64 letters, digits, '_' or '-'")
         if name.lower() in _RESERVED:
             raise ValueError(f"member name {name!r} is reserved (its files would be the CA's)")
-        if name in seen:
+        if name.lower().endswith("-key"):
+            # <m>-key.pem is member m's private key: a member "m-key" would write its
+            # certificate over it (and "ca-key" over the CA's key).
+            raise ValueError(f"member name {name!r} must not end in '-key'")
+        if name.lower() in seen:  # case-insensitive file systems would merge them
             raise ValueError(f"member name {name!r} given more than once")
-        seen.add(name)
+        seen.add(name.lower())
     return names
 
 

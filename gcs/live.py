@@ -100,7 +100,7 @@ class Vehicle:
     speed: float = 0.0
     heading: float = 0.0
     time_boot_ms: int = 0
-    mode: str = "?"
+    mode: str = wire.UNKNOWN_MODE
     armed: bool = False
     heard_at: float = -math.inf
     position_at: float = -math.inf
@@ -697,7 +697,10 @@ class LiveRun:
             nbrs = str(len(diag[0].visible_neighbours)) if diag is not None and fresh else "-"
             solve = f"{diag[0].solver_ms:.2f}" if diag is not None and fresh else "-"
             sub = str(int(f.subswarm[row])) if f is not None and row < f.subswarm.size else "-"
-            mode, armed = ("-", "-") if v.via_bus else (v.mode, "yes" if v.armed else "no")
+            if v.mode == wire.UNKNOWN_MODE:  # no heartbeat yet (bus-watched: no report yet)
+                mode, armed = v.mode, "-"
+            else:
+                mode, armed = v.mode, "yes" if v.armed else "no"
             system = "-" if v.system_id is None else str(v.system_id)
             lines.append(
                 f"{k:>4} {system:>4} {mode:<9} {armed:<5} {link:>6} "
@@ -803,7 +806,8 @@ class DiagFeed:
         """Decode what waits; returns how many samples were taken."""
         now = time.monotonic()
         taken = 0
-        while (sample := self._sub.try_recv()) is not None:
+        # At most a ring's worth a call: a flood cannot hold the watch loop here.
+        while taken < DIAG_RING_CAPACITY and (sample := self._sub.try_recv()) is not None:
             taken += 1
             # Monitoring only: a malformed diag is dropped (the agents' filters count theirs).
             with contextlib.suppress(wire.WireError):

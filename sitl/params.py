@@ -152,11 +152,12 @@ def encode_value(table: ParamTable, spec: ParamSpec, value: float) -> tuple[floa
     return value, MAV_PARAM_TYPE_REAL32
 
 
-def decode_value(table: ParamTable, spec: ParamSpec, param_value: float, param_type: int) -> float:
-    """The value a PARAM_SET asks for: with bytewise integers an INT32 set carries the int's
-    bytes; anything else is the number itself (`ParamStore.set` refuses a fraction for an
-    integer)."""
-    if spec.integer and table.bytewise_integers and param_type == MAV_PARAM_TYPE_INT32:
+def decode_value(table: ParamTable, spec: ParamSpec, param_value: float) -> float:
+    """The value a PARAM_SET asks for. With bytewise integers the float field holds the int's
+    bytes whatever param_type says, as PX4 copies them: a client that sends 3.0 as a REAL32
+    sets 1077936128 (refused here as out of range), as on the real thing. Otherwise the number
+    itself (`ParamStore.set` refuses a fraction for an integer)."""
+    if spec.integer and table.bytewise_integers:
         value: float = struct.unpack("<i", struct.pack("<f", param_value))[0]
         return value
     return param_value

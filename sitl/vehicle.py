@@ -860,9 +860,7 @@ class VehicleBase:
         spec = self.params.table.spec(name)
         assert spec is not None
         try:
-            value = decode_value(
-                self.params.table, spec, float(msg.param_value), int(msg.param_type)
-            )
+            value = decode_value(self.params.table, spec, float(msg.param_value))
             self.params.set(name, value)
         except ParamError as exc:
             self.counters["param_refused"] += 1
@@ -1186,8 +1184,15 @@ class Px4Vehicle(VehicleBase):
             return "Arming denied: no offboard setpoints"
         return None
 
+    def set_mode(self, custom_mode: int, snap: Snapshot, now_s: float) -> bool:
+        accepted = super().set_mode(custom_mode, snap, now_s)
+        if accepted:  # someone chose a mode, even the Hold it is in: theirs, no failsafe action
+            self._failsafe_pending = None
+        return accepted
+
     def _disarm(self, reason: str) -> None:
         super()._disarm(reason)
+        self._failsafe_pending = None  # or the next arming would fly it at once
         # After landing PX4 falls back to Hold rather than stay in a mode it cannot arm in.
         if self.mode in PX4_NO_ARMING or self.mode == Px4Mode.AUTO_TAKEOFF:
             self.mode = Px4Mode.AUTO_LOITER  # (the resets of a mode change are done)

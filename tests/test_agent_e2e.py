@@ -70,8 +70,10 @@ def test_three_agents_fly_s1_n3_to_arrival_then_abort(tmp_path: Path, scenario: 
         hold = wire.encode_command(wire.CommandMessage("hold"))
         run.observer.put_raw(wire.command_key(run.swarm), hold)
         run.until(lambda: run.all_status("holding"), 5.0, "hold")
-        run.pump_for(2.0)
-        assert all(p[2] > 15.0 for p in run.watch.positions.values())  # not landing
+        held = {k: p[2] for k, p in run.watch.positions.items()}
+        run.pump_for(6.0)  # a landing at LAND_SPEED would be metres down by now
+        for k, p in run.watch.positions.items():
+            assert p[2] == pytest.approx(held[k], abs=0.5), (k, held[k], p[2])
         # Then an abort: every agent flies its configured action (land).
         abort = wire.encode_command(wire.CommandMessage("abort"))
         run.observer.put_raw(wire.command_key(run.swarm), abort)

@@ -118,7 +118,7 @@ def test_outsiders_cannot_join(
         heard = heard_during_window(a, [member, *outsiders])
         assert set(heard) == {2}, f"outsiders heard: {sorted(set(heard) - {2})}"
         # The member kept getting through to the end, so the silence above is not a dead bus.
-        assert len(heard[2]) > 0.5 * WINDOW_S / 0.05
+        assert len(heard[2]) >= 5  # not a rate: a loaded machine publishes fewer
         assert max(heard[2]) > began + WINDOW_S - 0.5
         # Refused at the handshake: agent-1 has exactly one peer session, the member's.
         peers = {str(zid) for zid in a.session.info.peers_zid()}
@@ -156,6 +156,7 @@ def test_name_verification_checks_the_dialled_address(tmp_path: Path) -> None:
         open_bus(2, lax, connect=port) as lax_member,
         open_bus(3, configs["m"], connect=port) as strict_member,
     ):
+        exchange(lax_member, a, state(2, 0))  # its handshake done, however slow the machine
         heard = heard_during_window(a, [lax_member, strict_member])
         assert set(heard) == {2}
     off = make_swarm_certificates(tmp_path / "off", ["m"], verify_name_on_connect=False)
@@ -197,7 +198,11 @@ def test_certificate_files(tmp_path: Path) -> None:
     with pytest.raises((ValueError, TypeError)):
         foreign.verify_directly_issued_by(ca)
 
-    for bad in (["a", "a"], ["bad name"], ["a/b"], [""], ["x" * 65], ["ca"], [], "agent-1"):
+    bad_members = (
+        ["a", "a"], ["bad name"], ["a/b"], [""], ["x" * 65], ["ca"], [], "agent-1",
+        ["ca-key"], ["gcs", "gcs-Key"], ["Agent-1", "agent-1"],  # files that would collide
+    )  # fmt: skip
+    for bad in bad_members:
         with pytest.raises(ValueError):
             make_swarm_certificates(tmp_path / "bad", bad)
     with pytest.raises(ValueError):

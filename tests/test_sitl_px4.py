@@ -137,11 +137,15 @@ def test_offboard_flies_velocity_and_yaw_rate_as_guided_does() -> None:
     ids=["default-return", "hold", "land"],
 )
 def test_losing_the_stream_for_com_of_loss_t_triggers_the_failsafe(
-    obl_rc_act: float | None, failsafe: Px4Mode
+    obl_rc_act: int | None, failsafe: Px4Mode
 ) -> None:
     sim = px4_sim()
     if obl_rc_act is not None:
-        sim.send(C.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", obl_rc_act, 9))
+        sim.send(
+            C.MAVLink_param_set_message(
+                1, 1, b"COM_OBL_RC_ACT", float_bits(obl_rc_act), C.MAV_PARAM_TYPE_INT32
+            )
+        )
     sim.run(0.5)
     take_off(sim, 8.0)
     enter_offboard(sim)
@@ -175,6 +179,29 @@ def test_a_mode_change_during_the_failsafe_hold_cancels_the_action() -> None:
     assert set_mode(sim, MAIN_AUTO, SUB_LAND) == ACCEPTED
     sim.run(6.0)
     assert vehicle(sim).mode == Px4Mode.AUTO_LAND  # the pilot's choice, not the Return
+
+
+def test_choosing_hold_during_the_failsafe_hold_or_disarming_also_cancels_it() -> None:
+    sim = px4_sim()
+    sim.run(0.5)
+    take_off(sim, 8.0)
+    enter_offboard(sim)
+    hover(sim, 1.0)
+    sim.run(2.0)
+    assert vehicle(sim).mode == Px4Mode.AUTO_LOITER  # failsafe hold, Return pending
+    assert set_mode(sim, MAIN_AUTO, SUB_LOITER) == ACCEPTED  # a GCS says: hold here
+    sim.run(6.0)
+    assert vehicle(sim).mode == Px4Mode.AUTO_LOITER
+    # Pending when landing and disarming: the next arming does not fly it.
+    enter_offboard(sim)
+    hover(sim, 1.0)
+    sim.run(2.0)
+    assert vehicle(sim).mode == Px4Mode.AUTO_LOITER
+    assert sim.ack(C.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == ACCEPTED  # forced disarm
+    sim.run(6.0)
+    assert sim.ack(C.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
+    sim.run(1.0)
+    assert vehicle(sim).mode == Px4Mode.AUTO_LOITER
 
 
 def test_without_a_failsafe_delay_the_action_is_at_once() -> None:
@@ -289,12 +316,13 @@ def test_px4_parameters_and_streams() -> None:
     replies = sim.send(C.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", 7.0, 9))
     assert replies[0].param_type == C.MAV_PARAM_TYPE_INT32
     assert int_of(replies[0].param_value) == 0  # disarm on offboard loss not emulated: refused
-    # An INT32 set carries the int's bytes, as PX4 reads it; a fraction is refused.
+    # An INT32 set carries the int's bytes, as PX4 reads it; a float sent as the number is
+    # read the same way (3.0's bytes: far out of range), so it is refused.
     replies = sim.send(
         C.MAVLink_param_set_message(1, 1, b"NAV_RCL_ACT", float_bits(3), C.MAV_PARAM_TYPE_INT32)
     )
     assert int_of(replies[0].param_value) == 3
-    replies = sim.send(C.MAVLink_param_set_message(1, 1, b"NAV_RCL_ACT", 1.5, 9))
+    replies = sim.send(C.MAVLink_param_set_message(1, 1, b"NAV_RCL_ACT", 1.0, 9))
     assert int_of(replies[0].param_value) == 3
     # PX4 answers SET_MESSAGE_INTERVAL, not the old REQUEST_DATA_STREAM.
     sim.send(C.MAVLink_request_data_stream_message(1, 1, C.MAV_DATA_STREAM_ALL, 50, 1))

@@ -74,15 +74,22 @@ def test_diag_mission_command_round_trip() -> None:
 
 
 @pytest.mark.parametrize(
-    "mode, armed",
-    [("\x1b[2J", True), ("GUIDED\n", True), ("", True), ("X" * 33, True), ("GUIDED", 1)],
-    ids=["ansi-escape", "newline", "empty", "too-long", "armed-not-bool"],
+    "mode", ["\x1b[2J", "GUIDED\n", "", "X" * 33], ids=["ansi-escape", "newline", "empty", "long"]
 )
-def test_state_refuses_a_mode_the_terminal_should_not_print(mode: str, armed: object) -> None:
+def test_a_mode_the_terminal_should_not_print_is_unknown_but_the_state_stands(mode: str) -> None:
     doc = _doc(wire.encode_state(STATE))
-    doc.update(mode=mode, armed=armed)
-    with pytest.raises(wire.WireError, match="malformed"):
-        wire.decode_state(_raw(doc))
+    doc["mode"] = mode
+    decoded = wire.decode_state(_raw(doc))
+    assert decoded.mode == wire.UNKNOWN_MODE
+    assert decoded == replace(STATE, mode=wire.UNKNOWN_MODE)  # position and the rest kept
+
+
+def test_state_refuses_mode_and_armed_of_the_wrong_type() -> None:
+    for field, value in (("armed", 1), ("armed", "yes"), ("mode", 4), ("mode", "x" * 5000)):
+        doc = _doc(wire.encode_state(STATE))
+        doc[field] = value
+        with pytest.raises(wire.WireError, match="malformed"):
+            wire.decode_state(_raw(doc))
 
 
 def test_encoder_refuses_nan_at_the_sender() -> None:
