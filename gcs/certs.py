@@ -10,7 +10,36 @@ mutual TLS lets onto the bus only the holders of a key the swarm's CA signed.
   connects), subject alternative names from ``hosts``.
 - ``<member>.json5``: the TLS part of that member's Zenoh configuration (absolute paths), to pass
   as the bus's config file (``BusSettings(config_file=...)`` or the agents' ``--zenoh-config``)
-  with ``tls/HOST:PORT`` endpoints.
+  with ``tls/HOST:PORT`` endpoints, and (unless ``access_control=False``) its access control.
+
+Access control (`zenoh_access_control`, Zenoh's ``access_control`` section): mTLS proves only
+that a peer is a member; the ACL adds what each member may publish. Every member's session
+checks what comes in from each remote peer against the common name of that peer's certificate
+(the member name, ``cert_common_names`` subjects), deny by default:
+
+- from ``gcs``: puts on ``meshswarm/*/mission`` and ``meshswarm/*/command``;
+- from ``agent-<k>`` (k a wire agent id, 1..250, written without leading zeros): puts on
+  ``meshswarm/*/uav/<k>/state`` and ``meshswarm/*/uav/<k>/diag`` only, so a captured vehicle's
+  certificate can neither speak for another vehicle nor command the swarm;
+- from anyone else (observers, recorders, ``agent-0``, ``GCS``, ...): no puts at all;
+- from every member: subscriptions (``declare_subscriber`` on anything), so data is routed to
+  them;
+- deletes, queries, queryables, replies and liveliness from remote peers: refused (the bus uses
+  none of them); a peer whose name is not a member of this swarm gets nothing either way.
+
+The session's own outgoing traffic (``egress``, every message kind, to every member) is allowed
+explicitly: with deny by default, Zenoh's ACL would otherwise also stop the session's own puts and
+the declarations of its own subscriptions, so it would neither send nor receive.
+
+Limits: the ACL is enforced by each receiving peer on its own links, so a member's own process can
+still publish what its certificate allows (a captured agent-3 can still lie about vehicle 3), and
+a peer running without this section accepts anything from members. A put the ACL refuses is
+dropped inside Zenoh: the bus's filter never sees it, so it is not counted in `Bus.rejected`.
+``*`` stands for the swarm name, which is not restricted: a member may publish its keys under any
+swarm name (one CA's certificates can serve several swarms). The rules follow `agent.wire`'s key
+layout. Only peer-to-peer links were tested: through a zenohd router (client mode) a member sees
+the router's certificate, not the publisher's, so the section would have to be on the router.
+The section is fixed at session start: a member added later needs new configurations for all.
 
 Private keys are written with mode 0o600 (created so, never readable by others in between).
 Everything is built in memory first (`_issue`), so a refused argument writes nothing.
@@ -34,12 +63,17 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from agent import wire
+
 __all__ = [
     "CA_CERT",
     "CA_KEY",
+    "GCS_MEMBER",
     "MEMBER_NAME",
     "VERIFY_NAME_ON_CONNECT",
     "make_swarm_certificates",
+    "member_publications",
+    "zenoh_access_control",
     "zenoh_tls_config",
 ]
 
@@ -54,6 +88,17 @@ _DNS_NAME = re.compile(r"(?=.{1,253}\Z)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9]
 _CLOCK_SKEW = dt.timedelta(minutes=10)
 """Certificates are valid from a little before now: vehicles' clocks disagree."""
 _ORGANISATION = "meshswarm"
+GCS_MEMBER = "gcs"
+"""The member whose certificate may publish the mission and commands."""
+_AGENT_MEMBER = re.compile(r"agent-([1-9][0-9]{0,2})")
+"""``agent-<k>``: the member that may publish agent k's state and diagnostics."""
+_ANY_SWARM = "*"
+"""One key-expression chunk: any swarm name."""
+_ACL_MESSAGES = (
+    "put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+    "liveliness_token", "declare_liveliness_subscriber", "liveliness_query",
+)  # fmt: skip
+"""Every message kind Zenoh 1.10's access control knows."""
 
 VERIFY_NAME_ON_CONNECT = True
 """Default of Zenoh's ``transport/link/tls/verify_name_on_connect`` in the written configs.
@@ -232,6 +277,52 @@ def zenoh_tls_config(
     }
 
 
+def member_publications(member: str) -> tuple[str, ...]:
+    """The key expressions a member's certificate may publish on (see the module's docstring)."""
+    if member == GCS_MEMBER:
+        return (wire.mission_key(_ANY_SWARM), wire.command_key(_ANY_SWARM))
+    match = _AGENT_MEMBER.fullmatch(member)
+    if match is not None and wire.MIN_AGENT_ID <= int(match[1]) <= wire.MAX_AGENT_ID:
+        agent_id = int(match[1])
+        return (wire.state_key(_ANY_SWARM, agent_id), wire.diag_key(_ANY_SWARM, agent_id))
+    return ()
+
+
+def zenoh_access_control(members: Sequence[str]) -> dict[str, object]:
+    """Zenoh's ``access_control`` section for a swarm of `members` (the same for every member):
+    deny by default; to each member, egress of everything and ingress of its subscriptions and
+    of the puts `member_publications` lists, recognised by its certificate's common name."""
+    names = _check_members(members)
+    rules: list[dict[str, object]] = [
+        {"id": "egress", "messages": list(_ACL_MESSAGES), "flows": ["egress"],
+         "permission": "allow", "key_exprs": ["**"]},
+        {"id": "subscribe", "messages": ["declare_subscriber"], "flows": ["ingress"],
+         "permission": "allow", "key_exprs": ["**"]},
+    ]  # fmt: skip
+    subjects: list[dict[str, object]] = []
+    policies: list[dict[str, object]] = []
+    for name in names:
+        granted = ["egress", "subscribe"]
+        keys = member_publications(name)
+        if keys:
+            rules.append(
+                {"id": f"publish:{name}", "messages": ["put"], "flows": ["ingress"],
+                 "permission": "allow", "key_exprs": list(keys)}
+            )  # fmt: skip
+            granted.append(f"publish:{name}")
+        subjects.append({"id": name, "cert_common_names": [name]})
+        policies.append({"id": name, "subjects": [name], "rules": granted})
+    return {
+        "access_control": {
+            "enabled": True,
+            "default_permission": "deny",
+            "rules": rules,
+            "subjects": subjects,
+            "policies": policies,
+        }
+    }
+
+
 def _write(path: Path, data: bytes, mode: int) -> None:
     """Write `data` to `path` with exactly `mode`: into a temporary file created with that mode
     in the same directory, then renamed over `path`, so no reader sees it partial or looser."""
@@ -256,6 +347,7 @@ def make_swarm_certificates(
     hosts: Sequence[str] = ("localhost", "127.0.0.1"),
     overwrite: bool = False,
     verify_name_on_connect: bool = VERIFY_NAME_ON_CONNECT,
+    access_control: bool = True,
 ) -> dict[str, Path]:
     """A new swarm CA and, for each member, a key, a certificate signed by the CA and a Zenoh
     JSON5 configuration file (see the module's docstring), written into `out_dir` (created if
@@ -265,7 +357,9 @@ def make_swarm_certificates(
     subject alternative names (IP addresses as IPAddress entries, others as DNSName). Refuses
     (ValueError, nothing written) if `out_dir` already holds a CA or any file it would write,
     unless `overwrite`; a new CA makes certificates from an older one useless against it.
-    `verify_name_on_connect`: see `VERIFY_NAME_ON_CONNECT`.
+    `verify_name_on_connect`: see `VERIFY_NAME_ON_CONNECT`. `access_control`: add to every
+    configuration the section `zenoh_access_control` makes (who may publish what); off, any
+    member may publish on any key.
     """
     names = _check_members(members)
     if isinstance(valid_days, bool) or not isinstance(valid_days, int) or valid_days < 1:
@@ -286,6 +380,7 @@ def make_swarm_certificates(
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"{out_dir} exists and is not a directory")
     ca, issued = _issue(names, valid_days, hosts, dt.datetime.now(dt.UTC))
+    acl = zenoh_access_control(names) if access_control else {}
 
     out_dir.mkdir(parents=True, exist_ok=True)
     _write(ca_key, ca.key_pem, 0o600)
@@ -297,7 +392,7 @@ def make_swarm_certificates(
         _write(cert, issued[name].cert_pem, 0o644)
         config = out_dir / f"{name}.json5"
         tls = zenoh_tls_config(ca_cert, cert, key, verify_name_on_connect=verify_name_on_connect)
-        text = json.dumps(tls, indent=2) + "\n"
+        text = json.dumps(tls | acl, indent=2) + "\n"
         _write(config, text.encode(), 0o644)
         configs[name] = config
     return configs

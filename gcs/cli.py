@@ -244,6 +244,7 @@ def cmd_certs(args: argparse.Namespace) -> int:
         configs = make_swarm_certificates(
             Path(args.out_dir), members, valid_days=args.days, hosts=args.hosts,
             overwrite=args.overwrite, verify_name_on_connect=not args.no_verify_name,
+            access_control=not args.no_access_control,
         )  # fmt: skip
     except ValueError as err:
         raise ConfigError(str(err)) from None
@@ -387,6 +388,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-verify-name", action="store_true",
         help="do not check that a listener's certificate names the address dialled (for "
         "addresses not known in advance; the CA signature still keeps outsiders off)",
+    )  # fmt: skip
+    certs.add_argument(
+        "--no-access-control", action="store_true",
+        help="leave out the access control (by default gcs alone may publish mission and "
+        "commands, agent-K only agent K's state and diagnostics)",
     )  # fmt: skip
     certs.set_defaults(handler=cmd_certs)
 

@@ -1,7 +1,9 @@
 """Bus authentication: Zenoh mutual TLS with certificates from `gcs.certs`, real sessions on
 loopback (tls endpoints on free ports, multicast scouting off). Members of one CA exchange
 states; sessions with another CA's certificate, with no certificate or with no TLS at all do not
-get through, checked over a window in which a member's states keep arriving."""
+get through, checked over a window in which a member's states keep arriving. The access control
+written with the certificates lets a member publish only its own keys: a vehicle's certificate
+cannot speak for another vehicle nor send the GCS's commands."""
 
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ import ipaddress
 import json
 import stat
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -19,9 +21,10 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID
 from test_bus import SWARM, exchange, state  # the plain bus tests' helpers
 
+from agent import wire
 from agent.bus import Bus, BusSettings
 from agent.testing import free_port
-from gcs.certs import make_swarm_certificates, zenoh_tls_config
+from gcs.certs import make_swarm_certificates, member_publications, zenoh_tls_config
 from gcs.cli import EXIT_BAD_INPUT, EXIT_OK, main
 
 WARMUP_SEQ_END = 600
@@ -54,15 +57,19 @@ def write_config(path: Path, tls: dict[str, object]) -> Path:
     return path
 
 
-def heard_during_window(receiver: Bus, senders: list[Bus]) -> dict[int, list[float]]:
-    """Every sender publishes every 50 ms for WINDOW_S; {sender id: receive times (monotonic)}
-    of what the receiver accepted."""
+def heard_during_window(
+    receiver: Bus, senders: list[Bus], also: Callable[[int], None] | None = None
+) -> dict[int, list[float]]:
+    """Every sender publishes every 50 ms for WINDOW_S (and `also(seq)` runs each round);
+    {sender id: receive times (monotonic)} of what the receiver accepted."""
     heard: dict[int, list[float]] = {}
     seq = WARMUP_SEQ_END
     end = time.monotonic() + WINDOW_S
     while time.monotonic() < end:
         for sender in senders:
             sender.publish_state(state(sender.own_id, seq))
+        if also is not None:
+            also(seq)
         seq += 1
         time.sleep(0.05)
         for msg, at in receiver.take_states():
@@ -70,9 +77,19 @@ def heard_during_window(receiver: Bus, senders: list[Bus]) -> dict[int, list[flo
     return heard
 
 
+def spoof_state_of(spoofer: Bus, victim_id: int) -> Callable[[int], None]:
+    """`also` for `heard_during_window`: the spoofer publishes a well-formed state of
+    `victim_id` on the victim's own key, which the receiver's StateFilter would accept."""
+    return lambda seq: spoofer.put_raw(
+        wire.state_key(SWARM, victim_id), wire.encode_state(state(victim_id, seq))
+    )
+
+
 @pytest.fixture
 def swarm(tmp_path: Path) -> dict[str, Path]:
-    return make_swarm_certificates(tmp_path / "swarm", ["agent-1", "agent-2"])
+    return make_swarm_certificates(
+        tmp_path / "swarm", ["gcs", "agent-1", "agent-2", "agent-3", "observer"]
+    )
 
 
 @pytest.fixture
@@ -89,6 +106,110 @@ def test_members_of_one_ca_exchange_states(
     with open_bus(2, swarm["agent-2"], connect=port) as b:
         assert exchange(b, a, state(2, 0))[0].id == 2
         assert exchange(a, b, state(1, 0))[0].id == 1
+
+
+def test_a_vehicle_certificate_cannot_speak_for_another_vehicle(
+    swarm: dict[str, Path], listener: tuple[Bus, int]
+) -> None:
+    a, port = listener
+    with (
+        open_bus(3, swarm["agent-3"], connect=port) as captured,
+        open_bus(7, swarm["observer"], connect=port) as observer,
+    ):
+        exchange(captured, a, state(3, 0))  # its link is up, its own states get through
+        # The observer subscribes: agent-1's states reach it (routing to subscribers works).
+        assert exchange(a, observer, state(1, 0))[0].id == 1
+        began = time.monotonic()
+        heard = heard_during_window(a, [captured, observer], also=spoof_state_of(captured, 5))
+        assert set(heard) == {3}, f"accepted from agent-3's or the observer's session: {heard}"
+        assert len(heard[3]) >= 5 and max(heard[3]) > began + WINDOW_S - 0.5
+        assert a.rejected() == {}  # refused by Zenoh's ACL, never seen by the bus's filter
+
+
+def test_without_access_control_a_member_can_spoof(tmp_path: Path) -> None:
+    # The same spoof as above with access_control=False gets through: the ACL is what stops it.
+    open_swarm = make_swarm_certificates(
+        tmp_path / "open", ["agent-1", "agent-3"], access_control=False
+    )
+    assert "access_control" not in json.loads(open_swarm["agent-1"].read_text())
+    port = free_port()
+    with (
+        open_bus(1, open_swarm["agent-1"], listen=port) as a,
+        open_bus(3, open_swarm["agent-3"], connect=port) as captured,
+    ):
+        exchange(captured, a, state(3, 0))
+        spoof = spoof_state_of(captured, 5)
+        got: list[wire.StateMessage] = []
+        deadline = time.monotonic() + 10.0
+        seq = WARMUP_SEQ_END
+        while not any(m.id == 5 for m in got):
+            assert time.monotonic() < deadline, "the spoofed state never arrived"
+            spoof(seq)
+            seq += 1
+            time.sleep(0.02)
+            got.extend(m for m, _ in a.take_states())
+
+
+def test_only_the_gcs_certificate_commands_the_swarm(
+    swarm: dict[str, Path], listener: tuple[Bus, int]
+) -> None:
+    a, port = listener
+    mission = wire.MissionMessage("real", (100.0, 0.0), (), 5.0, (40.0, 14.0, 0.0), 20.0)
+    forged = wire.MissionMessage("forged", (-100.0, 0.0), (), 5.0, (40.0, 14.0, 0.0), 20.0)
+    abort, go = (wire.encode_command(wire.CommandMessage(a)) for a in ("abort", "go"))
+    with (
+        open_bus(100, swarm["gcs"], connect=port) as gcs,
+        open_bus(3, swarm["agent-3"], connect=port) as captured,
+    ):
+        exchange(captured, a, state(3, 0))  # agent-3's link is up
+        assert exchange(a, gcs, state(1, 0))[0].id == 1  # the GCS hears the agents
+        commands: list[wire.CommandMessage] = []
+        missions: set[str] = set()
+        deadline = time.monotonic() + 10.0
+        end = None
+        while end is None or time.monotonic() < end:
+            assert time.monotonic() < deadline, "the GCS's command never arrived"
+            captured.put_raw(wire.command_key(SWARM), abort)
+            captured.put_raw(wire.mission_key(SWARM), wire.encode_mission(forged))
+            gcs.put_raw(wire.command_key(SWARM), go)
+            gcs.put_raw(wire.mission_key(SWARM), wire.encode_mission(mission))
+            time.sleep(0.05)
+            commands += a.take_commands()
+            if (heard := a.mission()) is not None:
+                missions.add(heard.mission_id)
+            if end is None and commands:
+                end = time.monotonic() + WINDOW_S  # the GCS gets through: now watch
+                deadline = end + 1.0
+        assert {c.action for c in commands} == {"go"}, commands
+        assert len(commands) >= 5
+        assert missions == {"real"}
+
+
+def test_access_control_grants_each_member_its_own_keys(tmp_path: Path) -> None:
+    members = ["gcs", "agent-1", "agent-12", "agent-0", "agent-01", "agent-251", "observer"]
+    configs = make_swarm_certificates(tmp_path / "s", members)
+    acl = json.loads(configs["agent-1"].read_text())["access_control"]
+    assert acl == json.loads(configs["observer"].read_text())["access_control"]
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    rules = {r["id"]: r for r in acl["rules"]}
+    by_name = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    assert by_name == {m: [m] for m in members}
+    ingress_puts = {
+        p["subjects"][0]: sorted(
+            k
+            for r in p["rules"]
+            if "ingress" in rules[r]["flows"] and "put" in rules[r]["messages"]
+            for k in rules[r]["key_exprs"]
+        )
+        for p in acl["policies"]
+    }
+    assert ingress_puts == {
+        "gcs": ["meshswarm/*/command", "meshswarm/*/mission"],
+        "agent-1": ["meshswarm/*/uav/1/diag", "meshswarm/*/uav/1/state"],
+        "agent-12": ["meshswarm/*/uav/12/diag", "meshswarm/*/uav/12/state"],
+        "agent-0": [], "agent-01": [], "agent-251": [], "observer": [],
+    }  # fmt: skip
+    assert member_publications("GCS") == member_publications("agent-x") == ()
 
 
 def test_outsiders_cannot_join(
@@ -143,7 +264,10 @@ def test_plain_session_cannot_join_a_tls_listener(
 def test_name_verification_checks_the_dialled_address(tmp_path: Path) -> None:
     # Both members' certificates name only 10.0.0.1, yet the listener is dialled at 127.0.0.1:
     # the one that checks names refuses it, the same certificate without the check gets through.
-    configs = make_swarm_certificates(tmp_path / "s", ["l", "m"], hosts=("10.0.0.1",))
+    # No access control: "m" publishes as two ids, which its certificate would not be allowed to.
+    configs = make_swarm_certificates(
+        tmp_path / "s", ["l", "m"], hosts=("10.0.0.1",), access_control=False
+    )
     tls = json.loads(configs["m"].read_text())["transport"]["link"]["tls"]
     assert tls["verify_name_on_connect"] is True
     lax = write_config(
@@ -198,7 +322,7 @@ def test_certificate_files(tmp_path: Path) -> None:
     with pytest.raises((ValueError, TypeError)):
         foreign.verify_directly_issued_by(ca)
 
-    bad_members = (
+    bad_members: tuple[list[str] | str, ...] = (
         ["a", "a"], ["bad name"], ["a/b"], [""], ["x" * 65], ["ca"], [], "agent-1",
         ["ca-key"], ["gcs", "gcs-Key"], ["Agent-1", "agent-1"],  # files that would collide
     )  # fmt: skip
