@@ -137,13 +137,20 @@ def run_publisher(args: argparse.Namespace) -> int:
     settings = BusSettings(listen=(args.listen,), connect=(args.connect,))
     session = zenoh.open(zenoh_config(settings))
     swarm = args.swarm
-    # As agent.bus.Bus declares them: states express (no batching delay), diags default.
+    # As agent.bus.Bus declares them (states express: no batching delay), but blocking when
+    # this one session's queue is full: fifty agents' traffic through one session made Zenoh
+    # drop at this sender (0.1-0.4 % of states and diags), which fifty sessions would not. A
+    # GCS too slow to take it all now shows as late slots and a rate below 5 Hz per id.
+    block = zenoh.CongestionControl.BLOCK
     state_pubs = {
-        k: session.declare_publisher(wire.state_key(swarm, k), express=True)
+        k: session.declare_publisher(
+            wire.state_key(swarm, k), express=True, congestion_control=block
+        )
         for k in range(1, args.n + 1)
     }
     diag_pubs = {
-        k: session.declare_publisher(wire.diag_key(swarm, k)) for k in range(1, args.n + 1)
+        k: session.declare_publisher(wire.diag_key(swarm, k), congestion_control=block)
+        for k in range(1, args.n + 1)
     }
     published: Counter[int] = Counter()
     late = 0
