@@ -168,34 +168,37 @@ def test_losing_the_stream_for_com_of_loss_t_triggers_the_failsafe(
     assert any("Offboard signal lost" in t for t in texts)
 
 
-def test_a_mode_change_during_the_failsafe_hold_cancels_the_action() -> None:
+def lose_offboard(sim: Sim) -> None:
+    """Fly OFFBOARD for a second, then stop the stream for 2 s: the failsafe has begun."""
+    enter_offboard(sim)
+    hover(sim, 1.0)
+    sim.run(2.0)
+
+
+def airborne_in_failsafe_hold() -> Sim:
+    """A vehicle in the failsafe's Hold after losing offboard, Return due in 5 s."""
     sim = px4_sim()
     sim.run(0.5)
     take_off(sim, 8.0)
-    enter_offboard(sim)
-    hover(sim, 1.0)
-    sim.run(2.0)  # offboard lost: Hold, Return due in 5 s
+    lose_offboard(sim)
     assert vehicle(sim).mode == Px4Mode.AUTO_LOITER
+    return sim
+
+
+def test_a_mode_change_during_the_failsafe_hold_cancels_the_action() -> None:
+    sim = airborne_in_failsafe_hold()
     assert set_mode(sim, MAIN_AUTO, SUB_LAND) == ACCEPTED
     sim.run(6.0)
     assert vehicle(sim).mode == Px4Mode.AUTO_LAND  # the pilot's choice, not the Return
 
 
 def test_choosing_hold_during_the_failsafe_hold_or_disarming_also_cancels_it() -> None:
-    sim = px4_sim()
-    sim.run(0.5)
-    take_off(sim, 8.0)
-    enter_offboard(sim)
-    hover(sim, 1.0)
-    sim.run(2.0)
-    assert vehicle(sim).mode == Px4Mode.AUTO_LOITER  # failsafe hold, Return pending
+    sim = airborne_in_failsafe_hold()
     assert set_mode(sim, MAIN_AUTO, SUB_LOITER) == ACCEPTED  # a GCS says: hold here
     sim.run(6.0)
     assert vehicle(sim).mode == Px4Mode.AUTO_LOITER
-    # Pending when landing and disarming: the next arming does not fly it.
-    enter_offboard(sim)
-    hover(sim, 1.0)
-    sim.run(2.0)
+    # Pending when disarming: the next arming does not fly it.
+    lose_offboard(sim)
     assert vehicle(sim).mode == Px4Mode.AUTO_LOITER
     assert sim.ack(C.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == ACCEPTED  # forced disarm
     sim.run(6.0)
@@ -209,9 +212,7 @@ def test_without_a_failsafe_delay_the_action_is_at_once() -> None:
     sim.send(C.MAVLink_param_set_message(1, 1, b"COM_FAIL_ACT_T", 0.0, 9))
     sim.run(0.5)
     take_off(sim, 8.0)
-    enter_offboard(sim)
-    hover(sim, 1.0)
-    sim.run(1.2)
+    lose_offboard(sim)
     assert vehicle(sim).mode == Px4Mode.AUTO_RTL
 
 
