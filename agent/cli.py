@@ -19,7 +19,7 @@ from types import FrameType
 
 from agent import wire
 from agent.bus import BusConfigError, settings_from_flags
-from agent.guidance.params import ConfigError
+from agent.guidance.params import MAX_ACTUATION_DELAY_S, ConfigError
 from agent.loop import Agent, AgentConfig, MissionSpec
 from agent.mavlink_link import LinkError
 
@@ -191,7 +191,7 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         actuation_delay_s=(
             None
             if args.actuation_delay is None
-            else _seconds_within(args.actuation_delay, "--actuation-delay", 2.0)
+            else _seconds_within(args.actuation_delay, "--actuation-delay", MAX_ACTUATION_DELAY_S)
         ),
         wait_go=args.wait_go or mission is None,
     )

@@ -126,20 +126,19 @@ def custom_mode(autopilot: Autopilot, mode: FlightMode) -> int:
     return (main << 16) | (sub << 24)
 
 
-_ARDUCOPTER_MODE_NAMES: dict[int, str] = mavutil.mode_mapping_bynumber(
-    dialect.MAV_TYPE_QUADROTOR
-)
+# custom_mode -> name, per autopilot (built once: every published state names its mode).
+_MODE_NAMES: dict[Autopilot, dict[int, str]] = {
+    autopilot: {custom_mode(autopilot, m): m.value.upper() for m in FlightMode}
+    for autopilot in Autopilot
+}
+_MODE_NAMES[Autopilot.ARDUPILOT].update(mavutil.mode_mapping_bynumber(dialect.MAV_TYPE_QUADROTOR))
 
 
 def mode_label(autopilot: Autopilot | None, number: int) -> str:
     """The name of a HEARTBEAT custom_mode: ArduPilot Copter's own names, PX4's by meaning
     (GUIDED for OFFBOARD, HOLD, ...), else the number."""
-    if autopilot is Autopilot.ARDUPILOT and number in _ARDUCOPTER_MODE_NAMES:
-        return _ARDUCOPTER_MODE_NAMES[number]
-    if autopilot is not None:
-        names = {custom_mode(autopilot, m): m.value.upper() for m in FlightMode}
-        return names.get(number, str(number))
-    return str(number)
+    names = _MODE_NAMES.get(autopilot) if autopilot is not None else None
+    return names.get(number, str(number)) if names is not None else str(number)
 
 
 def set_mode_params(autopilot: Autopilot, mode: FlightMode) -> tuple[float, ...]:

@@ -71,6 +71,7 @@ __all__ = [
     "GCS_MEMBER",
     "MEMBER_NAME",
     "VERIFY_NAME_ON_CONNECT",
+    "agent_member",
     "make_swarm_certificates",
     "member_publications",
     "zenoh_access_control",
@@ -275,6 +276,11 @@ def zenoh_tls_config(
             }
         }
     }
+
+
+def agent_member(agent_id: int) -> str:
+    """The member name of agent `agent_id`'s certificate (what `member_publications` reads)."""
+    return f"agent-{agent_id}"
 
 
 def member_publications(member: str) -> tuple[str, ...]:

@@ -235,11 +235,11 @@ def cmd_packing(args: argparse.Namespace) -> int:
 
 
 def cmd_certs(args: argparse.Namespace) -> int:
-    from gcs.certs import make_swarm_certificates
+    from gcs.certs import GCS_MEMBER, agent_member, make_swarm_certificates
 
     if not 0 <= args.agents <= wire.MAX_AGENT_ID:
         raise ConfigError(f"--agents must lie within [0, {wire.MAX_AGENT_ID}], got {args.agents}")
-    members = ["gcs", *(f"agent-{k}" for k in range(1, args.agents + 1)), *args.member]
+    members = [GCS_MEMBER, *(agent_member(k) for k in range(1, args.agents + 1)), *args.member]
     try:
         configs = make_swarm_certificates(
             Path(args.out_dir), members, valid_days=args.days, hosts=args.hosts,

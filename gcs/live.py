@@ -802,17 +802,16 @@ class DiagFeed:
             wire.all_diags_key(swarm), zenoh.handlers.RingChannel(DIAG_RING_CAPACITY)
         )
 
-    def drain(self) -> int:
-        """Decode what waits; returns how many samples were taken."""
+    def drain(self) -> None:
+        """Decode what waits, at most a ring's worth: a flood cannot hold the watch loop here."""
         now = time.monotonic()
-        taken = 0
-        # At most a ring's worth a call: a flood cannot hold the watch loop here.
-        while taken < DIAG_RING_CAPACITY and (sample := self._sub.try_recv()) is not None:
-            taken += 1
+        for _ in range(DIAG_RING_CAPACITY):
+            sample = self._sub.try_recv()
+            if sample is None:
+                return
             # Monitoring only: a malformed diag is dropped (the agents' filters count theirs).
             with contextlib.suppress(wire.WireError):
                 self.diags.add(wire.decode_diag(sample.payload.to_bytes()), now)
-        return taken
 
     def close(self) -> None:
         self._sub.undeclare()  # type: ignore[no-untyped-call]

@@ -25,7 +25,13 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass, coerce_value
+from agent.guidance.params import (
+    MAX_ACTUATION_DELAY_S,
+    ConfigError,
+    GuidanceParams,
+    build_dataclass,
+    coerce_value,
+)
 from sitl.model import HEADING, SPEED, STATE_WIDTH, VehicleLimits, X, Y, wrap_angle
 
 FloatArray = NDArray[np.float64]
@@ -150,7 +156,11 @@ class SimOptions:
         _check(self.comm_range_m > 0.0, "comm_range_m", "must be positive")
         _check(self.latency_s >= 0.0, "latency_s", "must not be negative")
         _check(0.0 <= self.loss_probability <= 1.0, "loss_probability", "must lie within [0, 1]")
-        _check(0.0 <= self.actuation_delay_s <= 2.0, "actuation_delay_s", "must lie within [0, 2]")
+        _check(
+            0.0 <= self.actuation_delay_s <= MAX_ACTUATION_DELAY_S,
+            "actuation_delay_s",
+            f"must lie within [0, {MAX_ACTUATION_DELAY_S:g}]",
+        )
 
 
 @dataclass(frozen=True)

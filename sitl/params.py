@@ -18,6 +18,7 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 from sitl.dynamics import Gains
+from sitl.mav import dialect
 from sitl.model import VehicleLimits
 
 
@@ -55,6 +56,13 @@ class ParamTable:
     """How integer parameters travel in PARAM_VALUE / PARAM_SET's float field: PX4 copies the
     int32's bytes (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE); False sends every value as
     a REAL32 number, as ArduPilot's float-cast encoding reads."""
+
+    @property
+    def param_capability(self) -> int:
+        """The MAV_PROTOCOL_CAPABILITY_PARAM_* flag AUTOPILOT_VERSION reports for this encoding."""
+        if self.bytewise_integers:
+            return int(dialect.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+        return int(dialect.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
 
     def spec(self, name: str) -> ParamSpec | None:
         return next((s for s in self.specs if s.name == name), None)
@@ -140,27 +148,16 @@ class ParamError(ValueError):
     """A parameter set was refused; the message says why."""
 
 
-MAV_PARAM_TYPE_INT32 = 6
-MAV_PARAM_TYPE_REAL32 = 9
+def int_as_float_bits(value: int) -> float:
+    """The float whose bytes are the int32 `value` (PX4's bytewise parameter encoding)."""
+    as_float: float = struct.unpack("<f", struct.pack("<i", value))[0]
+    return as_float
 
 
-def encode_value(table: ParamTable, spec: ParamSpec, value: float) -> tuple[float, int]:
-    """(param_value, param_type) of a PARAM_VALUE for this value."""
-    if spec.integer and table.bytewise_integers:
-        as_float: float = struct.unpack("<f", struct.pack("<i", round(value)))[0]
-        return as_float, MAV_PARAM_TYPE_INT32
-    return value, MAV_PARAM_TYPE_REAL32
-
-
-def decode_value(table: ParamTable, spec: ParamSpec, param_value: float) -> float:
-    """The value a PARAM_SET asks for. With bytewise integers the float field holds the int's
-    bytes whatever param_type says, as PX4 copies them: a client that sends 3.0 as a REAL32
-    sets 1077936128 (refused here as out of range), as on the real thing. Otherwise the number
-    itself (`ParamStore.set` refuses a fraction for an integer)."""
-    if spec.integer and table.bytewise_integers:
-        value: float = struct.unpack("<i", struct.pack("<f", param_value))[0]
-        return value
-    return param_value
+def float_bits_as_int(value: float) -> int:
+    """The int32 whose bytes are the float `value` (the inverse of `int_as_float_bits`)."""
+    as_int: int = struct.unpack("<i", struct.pack("<f", value))[0]
+    return as_int
 
 
 class ParamStore:
@@ -198,11 +195,32 @@ class ParamStore:
         specs = self.table.specs
         return specs[index].name if 0 <= index < len(specs) else None
 
-    def set(self, name: str, value: float) -> None:
-        """Set one value or raise ParamError, leaving every value unchanged."""
+    def wire_value(self, name: str) -> tuple[float, int]:
+        """(param_value, param_type) of the PARAM_VALUE of a known parameter."""
+        spec, value = self._spec_of(name), self._values[name]
+        if spec.integer and self.table.bytewise_integers:
+            return int_as_float_bits(round(value)), int(dialect.MAV_PARAM_TYPE_INT32)
+        return value, int(dialect.MAV_PARAM_TYPE_REAL32)
+
+    def set_from_wire(self, name: str, param_value: float) -> None:
+        """`set` from a PARAM_SET's float field. With bytewise integers it holds the int's
+        bytes whatever param_type says, as PX4 copies them: a client that sends 3.0 as a REAL32
+        sets 1077936128 (refused here as out of range), as on the real thing."""
+        spec = self._spec_of(name)
+        if spec.integer and self.table.bytewise_integers:
+            self.set(name, float(float_bits_as_int(param_value)))
+        else:
+            self.set(name, param_value)
+
+    def _spec_of(self, name: str) -> ParamSpec:
         spec = self.table.spec(name)
         if spec is None:
             raise ParamError(f"unknown parameter {name!r}")
+        return spec
+
+    def set(self, name: str, value: float) -> None:
+        """Set one value or raise ParamError, leaving every value unchanged."""
+        spec = self._spec_of(name)
         if spec.read_only:
             raise ParamError(f"{name} is read-only")
         if not math.isfinite(value) or not spec.low <= value <= spec.high:

@@ -50,12 +50,6 @@ CAPABILITIES = (
     | dialect.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | dialect.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
 )
-# How parameter values travel: PX4 copies an integer's bytes into the float field, ArduPilot
-# sends every value as a float number (sitl.params.encode_value).
-PARAM_ENCODING = {
-    dialect.MAV_AUTOPILOT_PX4: dialect.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
-    dialect.MAV_AUTOPILOT_ARDUPILOTMEGA: dialect.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT,
-}
 
 
 @dataclass(frozen=True)
@@ -89,6 +83,8 @@ class VehicleStatus:
     autopilot: int
     """MAV_AUTOPILOT_* of the personality."""
     flight_sw_version: int
+    param_capability: int
+    """How parameter values travel (`sitl.params.ParamTable.param_capability`)."""
 
 
 def _ms(now_s: float) -> int:
@@ -263,7 +259,7 @@ def position_target_local_ned(status: VehicleStatus, snap: Snapshot, now_s: floa
 
 def autopilot_version(status: VehicleStatus, snap: Snapshot, now_s: float) -> Message:
     return dialect.MAVLink_autopilot_version_message(
-        CAPABILITIES | PARAM_ENCODING.get(status.autopilot, 0),
+        CAPABILITIES | status.param_capability,
         status.flight_sw_version,
         0,
         0,

@@ -44,8 +44,6 @@ from sitl.params import (
     ParamError,
     ParamStore,
     ParamTable,
-    decode_value,
-    encode_value,
 )
 
 
@@ -372,6 +370,7 @@ class VehicleBase:
             target=target.echo if target is not None else None,
             autopilot=self.AUTOPILOT,
             flight_sw_version=self.FLIGHT_SW_VERSION,
+            param_capability=self.params.table.param_capability,
         )
 
     def _say(self, severity: int, text: str) -> None:
@@ -828,9 +827,7 @@ class VehicleBase:
     def _param_value(self, index: int) -> Message:
         name = self.params.name_at(index)
         assert name is not None
-        spec = self.params.table.spec(name)
-        assert spec is not None
-        value, kind = encode_value(self.params.table, spec, self.params[name])
+        value, kind = self.params.wire_value(name)
         return dialect.MAVLink_param_value_message(
             name.encode("ascii"), value, kind, len(self.params), index
         )
@@ -857,11 +854,8 @@ class VehicleBase:
         if index is None:
             self.counters["param_unknown"] += 1
             return
-        spec = self.params.table.spec(name)
-        assert spec is not None
         try:
-            value = decode_value(self.params.table, spec, float(msg.param_value))
-            self.params.set(name, value)
+            self.params.set_from_wire(name, float(msg.param_value))
         except ParamError as exc:
             self.counters["param_refused"] += 1
             self._say(dialect.MAV_SEVERITY_WARNING, str(exc))

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import struct
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -17,6 +16,7 @@ from test_sitl_vehicle import HOME, MASK_VEL_YAWRATE, Sim  # the in-process harn
 from agent.testing import SwarmRun
 from gcs.scenario import load_scenario
 from sitl.mav import dialect
+from sitl.params import float_bits_as_int, int_as_float_bits
 from sitl.process import FleetProcess
 from sitl.testing import hostile_message
 from sitl.vehicle import Px4Mode, Px4Vehicle, px4_custom_mode
@@ -143,7 +143,7 @@ def test_losing_the_stream_for_com_of_loss_t_triggers_the_failsafe(
     if obl_rc_act is not None:
         sim.send(
             C.MAVLink_param_set_message(
-                1, 1, b"COM_OBL_RC_ACT", float_bits(obl_rc_act), C.MAV_PARAM_TYPE_INT32
+                1, 1, b"COM_OBL_RC_ACT", int_as_float_bits(obl_rc_act), C.MAV_PARAM_TYPE_INT32
             )
         )
     sim.run(0.5)
@@ -299,32 +299,23 @@ def test_rtl_returns_home_and_lands() -> None:
     assert not vehicle(sim).armed
 
 
-def float_bits(value: int) -> float:
-    """An int32's bytes read as the float a PARAM_SET carries (PX4's bytewise encoding)."""
-    as_float: float = struct.unpack("<f", struct.pack("<i", value))[0]
-    return as_float
-
-
-def int_of(param_value: float) -> int:
-    as_int: int = struct.unpack("<i", struct.pack("<f", param_value))[0]
-    return as_int
-
-
 def test_px4_parameters_and_streams() -> None:
     sim = px4_sim()
     replies = sim.send(C.MAVLink_param_request_read_message(1, 1, b"COM_OF_LOSS_T", -1))
     assert replies[0].param_value == pytest.approx(1.0)
     replies = sim.send(C.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", 7.0, 9))
     assert replies[0].param_type == C.MAV_PARAM_TYPE_INT32
-    assert int_of(replies[0].param_value) == 0  # disarm on offboard loss not emulated: refused
+    # disarm on offboard loss is not emulated: refused
+    assert float_bits_as_int(replies[0].param_value) == 0
     # An INT32 set carries the int's bytes, as PX4 reads it; a float sent as the number is
     # read the same way (3.0's bytes: far out of range), so it is refused.
+    three = int_as_float_bits(3)
     replies = sim.send(
-        C.MAVLink_param_set_message(1, 1, b"NAV_RCL_ACT", float_bits(3), C.MAV_PARAM_TYPE_INT32)
+        C.MAVLink_param_set_message(1, 1, b"NAV_RCL_ACT", three, C.MAV_PARAM_TYPE_INT32)
     )
-    assert int_of(replies[0].param_value) == 3
+    assert float_bits_as_int(replies[0].param_value) == 3
     replies = sim.send(C.MAVLink_param_set_message(1, 1, b"NAV_RCL_ACT", 1.0, 9))
-    assert int_of(replies[0].param_value) == 3
+    assert float_bits_as_int(replies[0].param_value) == 3
     # PX4 answers SET_MESSAGE_INTERVAL, not the old REQUEST_DATA_STREAM.
     sim.send(C.MAVLink_request_data_stream_message(1, 1, C.MAV_DATA_STREAM_ALL, 50, 1))
     assert sim.ack(C.MAV_CMD_SET_MESSAGE_INTERVAL, C.MAVLINK_MSG_ID_ATTITUDE, 1e5) == ACCEPTED

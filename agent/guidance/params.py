@@ -21,6 +21,11 @@ class ConfigError(ValueError):
     """A configuration value or key was refused; the message names it."""
 
 
+MAX_ACTUATION_DELAY_S = 2.0
+"""Longest delay from a state measured to its setpoint acting that is taken as meant (ten
+periods at 5 Hz); beyond it a link is broken, not slow."""
+
+
 @dataclass(frozen=True)
 class GuidanceParams:
     """Everything one agent's guidance stack needs besides the mission geometry."""
@@ -85,7 +90,7 @@ class GuidanceParams:
     """Time constant of the vehicle's velocity loop (first order) that the MPC predicts with:
     the moves become accelerations of the velocity setpoint, which the vehicle follows with
     this lag. 0 is the paper's ideal flight control (eq. 13: the acceleration is flown)."""
-    actuation_delay_s: float = 0.0
+    actuation_delay_s: float = 0.0  # at most MAX_ACTUATION_DELAY_S
     """Delay from a state measured to the setpoint computed from it taking effect (telemetry
     latency, the link to the autopilot, its loop). The MPC starts from the state predicted that
     far ahead: its own through the velocity-lag model under the setpoint in force (exact up to
@@ -170,7 +175,11 @@ class GuidanceParams:
             "must lie within (0, 180]",
         )
         _require(self.max_threats >= 1, "max_threats", "must be at least 1")
-        _require(self.actuation_delay_s <= 2.0, "actuation_delay_s", "must be at most 2 s")
+        _require(
+            self.actuation_delay_s <= MAX_ACTUATION_DELAY_S,
+            "actuation_delay_s",
+            f"must be at most {MAX_ACTUATION_DELAY_S:g} s",
+        )
         _require(self.ahead_blend_deg <= 90.0, "ahead_blend_deg", "must be at most 90")
         _require(self.solver_max_iter >= 10, "solver_max_iter", "must be at least 10")
         _require(all(w > 0 for w in self.q_weights), "q_weights", "must all be positive")

@@ -77,8 +77,9 @@ def agent_tick(
     # Guidance acts when its setpoint does: every position actuation_delay_s on (who sees whom
     # changes slowly; the topology stays the one measured).
     delay = params.actuation_delay_s
-    ahead = positions + velocities * delay if delay > 0.0 else positions
+    ahead = positions
     if delay > 0.0:
+        ahead = positions + velocities * delay
         own_ahead, own_velocity = state_after_delay(
             positions[own_row], velocities[own_row], setpoint_velocity, params.velocity_lag_s,
             delay,
