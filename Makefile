@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 DEMO_DIR ?= runs/demo
 
-.PHONY: install test lint typecheck pytest demo bench clean
+.PHONY: install test test-fast lint typecheck pytest demo bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,12 +17,17 @@ install: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
 
 typecheck: $(STAMP)
 	$(VENV)/bin/mypy
 
 pytest: $(STAMP)
 	$(VENV)/bin/pytest
+
+# Everything but the tests marked slow (processes, Zenoh sessions, long closed-loop runs).
+test-fast: $(STAMP)
+	$(VENV)/bin/pytest -m "not slow"
 
 test: lint typecheck pytest
 
@@ -36,12 +41,12 @@ demo: $(STAMP)
 	@echo "replay: $(VENV)/bin/rerun $(DEMO_DIR)/run.rrd"
 
 bench: $(STAMP)
-	$(PY) benchmarks/bench_mpc.py
-	$(PY) benchmarks/bench_scenarios.py
-	$(PY) benchmarks/bench_sitl.py
-	$(PY) benchmarks/bench_agent.py --realtime-priority 10
-	$(PY) benchmarks/bench_gcs.py --agent-rates
-	$(PY) benchmarks/bench_live.py --case s1_n5:5 s2_n10:2
+	$(PY) -m benchmarks.bench_mpc
+	$(PY) -m benchmarks.bench_scenarios
+	$(PY) -m benchmarks.bench_sitl
+	$(PY) -m benchmarks.bench_agent --realtime-priority 10
+	$(PY) -m benchmarks.bench_gcs --agent-rates
+	$(PY) -m benchmarks.bench_live --case s1_n5:5 s2_n10:2
 
 clean:
 	rm -rf $(VENV) runs .mypy_cache .pytest_cache .ruff_cache

@@ -17,11 +17,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
-from agent import wire
-from agent.bus import BusConfigError, settings_from_flags
+from agent.bus import BusConfigError, settings_from_flags, wire
 from agent.guidance.params import MAX_ACTUATION_DELAY_S, ConfigError
-from agent.loop import Agent, AgentConfig, MissionSpec
-from agent.mavlink_link import LinkError
+from agent.loop import Agent, AgentConfig
+from agent.mavlink.link import LinkError
+from agent.mission import MissionSpec
 
 log = logging.getLogger("swarm-agent")
 
@@ -105,10 +105,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="wall seconds allowed for guided mode, arming and takeoff",
     )  # fmt: skip
     p.add_argument(
-        "--velocity-lag", type=float, default=0.5, metavar="S",
+        "--velocity-lag", type=float, default=None, metavar="S",
         help="time constant of the vehicle's velocity loop, which the MPC predicts with "
-        "(default 0.5 s: the built-in SITL's; a tuned ArduPilot or PX4 copter is 0.3-0.6 s; "
-        "0: an ideal vehicle, as the in-process simulator flies)",
+        "(default: the mission's velocity_lag_s, 0 in the shipped scenarios; the built-in "
+        "SITL's is 0.5 s, a tuned ArduPilot or PX4 copter's 0.3-0.6 s; 0: an ideal vehicle, as "
+        "the in-process simulator flies; at most 5)",
     )  # fmt: skip
     p.add_argument(
         "--actuation-delay", type=float, default=None, metavar="S",
@@ -159,7 +160,7 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
     mission = None
     if args.mission is not None:
         # Imported here: only a mission file needs the scenario loader.
-        from gcs.scenario import load_scenario
+        from agent.scenario import load_scenario
 
         try:
             mission = MissionSpec.from_scenario(load_scenario(args.mission))
@@ -187,7 +188,11 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         peer_drop_s=drop,
         stream_rate_hz=args.stream_rate,
         preflight_timeout_s=_positive(args.preflight_timeout, "--preflight-timeout"),
-        velocity_lag_s=_seconds_within(args.velocity_lag, "--velocity-lag", 5.0),
+        velocity_lag_s=(
+            None
+            if args.velocity_lag is None
+            else _seconds_within(args.velocity_lag, "--velocity-lag", 5.0)
+        ),
         actuation_delay_s=(
             None
             if args.actuation_delay is None

@@ -1,9 +1,9 @@
 """The agent process's loop: preflight, then one guidance tick per sampling period of vehicle time.
 
-`Guidance` is the pure part: own state + peer view in, setpoint and diagnostics out, through the
-same `agent_tick` the in-process simulator calls. `Agent` is the shell: it paces ticks by the
-vehicle's time_boot_ms (so a SITL at 10x flies the whole swarm at 10x), runs the failsafes, and
-leaves the vehicle holding on the way out.
+The decision itself is `agent.decision.Guidance`, the pure step the in-process simulator flies
+too. `Agent` is the shell around it: it paces ticks by the vehicle's time_boot_ms (so a SITL at
+10x flies the whole swarm at 10x), runs the failsafes, and leaves the vehicle holding on the way
+out.
 
 Clocks: peer ageing and tick pacing use vehicle time (seconds of time_boot_ms); telemetry age,
 command deadlines and warning rates use the wall clock given (monotonic seconds), because
@@ -20,152 +20,20 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
-from agent import frames, wire
-from agent.bus import Bus, BusSettings
-from agent.guidance.mpc import TrackingMpc
-from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass
-from agent.guidance.setpoint import SetpointShaper, altitude_hold_climb_rate
-from agent.guidance.tick import Mission, TickResult, agent_tick
-from agent.mavlink_link import (
-    Autopilot,
-    FlightMode,
-    Heartbeat,
-    LinkError,
-    MavlinkLink,
-    OwnState,
-    ShutdownError,
-    custom_mode,
-    mode_label,
-    own_state,
-)
-from agent.peers import PeerTable, PeerView
+from agent.bus import Bus, BusSettings, wire
+from agent.decision import Decision, Guidance
+from agent.guidance.params import ConfigError
+from agent.guidance.setpoint import altitude_hold_climb_rate
+from agent.mavlink.link import Heartbeat, LinkError, MavlinkLink, ShutdownError
+from agent.mavlink.messages import OwnState, own_state
+from agent.mavlink.modes import Autopilot, FlightMode, custom_mode, mode_label
+from agent.mission import MissionSpec
+from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerTable
 
 log = logging.getLogger(__name__)
-
-
-# --- the mission -------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class MissionSpec:
-    """Everything the agent needs to fly one mission."""
-
-    name: str
-    mission: Mission
-    params: GuidanceParams
-    arrival_radius_m: float
-    origin: frames.GeoPoint
-    altitude_m: float
-    """Flight altitude above the origin."""
-
-    @classmethod
-    def from_scenario(cls, scenario: Any) -> MissionSpec:
-        """From a `gcs.scenario.Scenario` (duck-typed: the agent does not import the GCS)."""
-        lat, lon, alt = scenario.geo.origin
-        return cls(
-            name=scenario.name,
-            mission=Mission(scenario.target_array, scenario.obstacle_array),
-            params=scenario.params,
-            arrival_radius_m=scenario.arrival_radius_m,
-            origin=frames.GeoPoint(lat, lon, alt),
-            altitude_m=scenario.geo.altitude_m,
-        )
-
-    @classmethod
-    def from_wire(cls, msg: wire.MissionMessage) -> MissionSpec:
-        """From the GCS's mission message; ConfigError if its parameters are refused."""
-        params = build_dataclass(GuidanceParams, msg.params, f"mission {msg.mission_id} params")
-        try:
-            origin = frames.GeoPoint(*msg.origin)
-        except ValueError as exc:
-            raise ConfigError(f"mission {msg.mission_id}: {exc}") from None
-        return cls(
-            name=msg.mission_id,
-            mission=Mission(np.array(msg.target), np.array(msg.obstacles).reshape(-1, 3)),
-            params=params,
-            arrival_radius_m=msg.arrival_radius_m,
-            origin=origin,
-            altitude_m=msg.altitude_m,
-        )
-
-    def to_wire(self) -> wire.MissionMessage:
-        o = self.origin
-        return wire.MissionMessage(
-            mission_id=self.name,
-            target=(float(self.mission.target[0]), float(self.mission.target[1])),
-            obstacles=tuple((float(a), float(b), float(c)) for a, b, c in self.mission.obstacles),
-            arrival_radius_m=self.arrival_radius_m,
-            origin=(o.lat_deg, o.lon_deg, o.alt_m),
-            altitude_m=self.altitude_m,
-            params=dataclasses.asdict(self.params),
-        )
-
-
-# --- the pure guidance step --------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Decision:
-    """One tick's output: the setpoint (mission frame) and what produced it."""
-
-    v_east: float
-    v_north: float
-    psi_rate: float
-    arrived: bool
-    result: TickResult | None
-    """None when the tick failed and the stop fallback was commanded."""
-    neighbour_ids: tuple[int, ...] = ()
-
-
-class Guidance:
-    """The guidance of one agent over its mission; stateful only through its warm-started MPC
-    and its setpoint shaper."""
-
-    def __init__(self, agent_id: int, spec: MissionSpec) -> None:
-        self.agent_id = agent_id
-        self.spec = spec
-        p = spec.params
-        self.mpc = TrackingMpc(p)
-        self.shaper = SetpointShaper(
-            p.sample_period_s, p.speed_max_mps, p.velocity_lag_s, p.accel_tangential_max_mps2
-        )
-        self.tick_errors = 0
-
-    def step(self, own: OwnState, peers: PeerView) -> Decision:
-        positions = np.vstack([[own.x, own.y], peers.positions])
-        speeds = np.concatenate([[own.speed], peers.speeds])
-        headings = np.concatenate([[own.heading], peers.headings])
-        fresh = positions[np.concatenate([[True], ~peers.stale])]
-        arrived = bool(
-            np.linalg.norm(fresh.mean(axis=0) - self.spec.mission.target)
-            <= self.spec.arrival_radius_m
-        )
-        base = self.shaper.base(np.array([own.vx, own.vy]))
-        try:
-            result = agent_tick(
-                0, positions, speeds, headings, self.spec.mission, self.mpc,
-                setpoint_velocity=base,
-            )  # fmt: skip
-        except Exception:
-            # The MPC has its own fallback for an infeasible QP; this is for anything else.
-            # A multicopter is safest stopped: its own controller then holds it.
-            self.tick_errors += 1
-            log.exception("agent %d: guidance tick failed; commanding a stop", self.agent_id)
-            self.shaper.reset()
-            return Decision(0.0, 0.0, 0.0, arrived, None)
-        ve, vn = self.shaper(base, result.solution.accel)
-        rate = result.u_heading  # the body turns with the path (eq. 22's u_psi)
-        if not all(math.isfinite(v) for v in (ve, vn, rate)):
-            self.tick_errors += 1
-            self.shaper.reset()
-            return Decision(0.0, 0.0, 0.0, arrived, result)
-        ids = np.concatenate([[self.agent_id], peers.ids])
-        neighbours = tuple(int(ids[r]) for r in result.visible_neighbours)
-        return Decision(ve, vn, rate, arrived, result, neighbours)
 
 
 class OverrideWatch:
@@ -222,9 +90,9 @@ class AgentConfig:
     abort_action: wire.AbortAction = "hold"
     telemetry_timeout_s: float = 1.0
     """Wall seconds without a position fix after which the agent stops commanding."""
-    peer_stale_s: float = 1.0
+    peer_stale_s: float = PEER_STALE_S
     """Vehicle seconds after which a silent peer is only a prediction."""
-    peer_drop_s: float = 3.0
+    peer_drop_s: float = PEER_DROP_S
     """Vehicle seconds after which a silent peer is forgotten."""
     stream_rate_hz: float = 20.0
     heartbeat_timeout_s: float = 30.0
@@ -310,9 +178,7 @@ class Agent:
         self._seq += 1
         p = own.point
         beat = self.link.heartbeat
-        mode = (
-            wire.UNKNOWN_MODE if beat is None else mode_label(beat.autopilot, beat.custom_mode)
-        )
+        mode = wire.UNKNOWN_MODE if beat is None else mode_label(beat.autopilot, beat.custom_mode)
         try:
             self.bus.publish_state(
                 wire.StateMessage(

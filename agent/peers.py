@@ -14,10 +14,15 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.wire import StateMessage
+from agent.bus.wire import StateMessage
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+
+PEER_STALE_S = 1.0
+"""Seconds of silence after which a peer is only a prediction (the agent's default)."""
+PEER_DROP_S = 3.0
+"""Seconds of silence after which a peer is forgotten (the agent's default)."""
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@
    tcp loopback, multicast scouting off), one-way, p50/p99/max. Bar: p99 <= 5 ms. Measured in
    one process (both sessions share the monotonic clock), so it includes the GIL hand-over.
 
-    .venv/bin/python benchmarks/bench_agent.py [--scenario configs/scenarios/s1_n10.toml]
+    .venv/bin/python -m benchmarks.bench_agent [--scenario configs/scenarios/s1_n10.toml]
                                               [--window 20] [--bus-samples 2000]
 """
 
@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from agent import wire
-from agent.bus import Bus, BusSettings
-from agent.testing import SwarmRun, free_port, read_rss_mb
-from gcs.scenario import load_scenario
+from agent.bus import Bus, BusSettings, wire
+from agent.scenario import load_scenario
+from gcs.launch import free_port
+from tests.support.swarm import SwarmRun, read_rss_mb
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -23,7 +23,7 @@ behind. The bar: no message missing by seq, no tick skipped, GCS CPU under 50 % 
 --agent-rates asks every vehicle for position and attitude at 20 Hz, as each swarm-agent does in
 `swarm-gcs run`; this SITL's rates are per vehicle, so there the GCS gets 20 Hz too.
 
-    .venv/bin/python benchmarks/bench_gcs.py [--window 30] [--warmup 5] [--agent-rates]
+    .venv/bin/python -m benchmarks.bench_gcs [--window 30] [--warmup 5] [--agent-rates]
                                             [--profile FILE] [--pairwise-max-n N]
 """
 
@@ -50,12 +50,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import zenoh
 
-from agent import frames, wire
-from agent.bus import Bus, BusSettings, zenoh_config
-from agent.mavlink_link import STREAMED
-from agent.testing import free_port, read_rss_mb
+from agent import frames
+from agent.bus import Bus, BusSettings, wire
+from agent.bus.session import SwarmEmulator
+from agent.mavlink.codec import dialect
+from agent.mavlink.messages import STREAMED
+from agent.scenario import Scenario, initial_states, load_scenario
+from gcs.launch import free_port
 from gcs.live import (
     GCS_BUS_ID,
     DiagFeed,
@@ -67,12 +69,12 @@ from gcs.live import (
     packet_header,
 )
 from gcs.metrics import RunMetrics
-from gcs.scenario import Scenario, initial_states, load_scenario
 from gcs.sim import mission_geometry
-from sitl.mav import dialect
 from sitl.process import FleetProcess
 from sitl.telemetry import DEFAULT_RATES_HZ
-from sitl.testing import UdpClient
+from tests.support.fleet import placed_fleet_args
+from tests.support.mavlink import UdpClient
+from tests.support.swarm import read_rss_mb
 
 ROOT = Path(__file__).resolve().parents[1]
 _TICKS = os.sysconf("SC_CLK_TCK")
@@ -135,23 +137,7 @@ def run_publisher(args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     settings = BusSettings(listen=(args.listen,), connect=(args.connect,))
-    session = zenoh.open(zenoh_config(settings))
-    swarm = args.swarm
-    # As agent.bus.Bus declares them (states express: no batching delay), but blocking when
-    # this one session's queue is full: fifty agents' traffic through one session made Zenoh
-    # drop at this sender (0.1-0.4 % of states and diags), which fifty sessions would not. A
-    # GCS too slow to take it all now shows as late slots and a rate below 5 Hz per id.
-    block = zenoh.CongestionControl.BLOCK
-    state_pubs = {
-        k: session.declare_publisher(
-            wire.state_key(swarm, k), express=True, congestion_control=block
-        )
-        for k in range(1, args.n + 1)
-    }
-    diag_pubs = {
-        k: session.declare_publisher(wire.diag_key(swarm, k), congestion_control=block)
-        for k in range(1, args.n + 1)
-    }
+    emulator = SwarmEmulator(settings, args.swarm, range(1, args.n + 1))
     published: Counter[int] = Counter()
     late = 0
     # Agents tick independently: spread the ids evenly over the period instead of bursting.
@@ -183,15 +169,12 @@ def run_publisher(args: argparse.Namespace) -> int:
             slack_used=False, fallback=False, active_constraints=2,
             visible_neighbours=neighbours, predicted=predicted, missed_deadlines=0,
         )  # fmt: skip
-        state_pubs[k].put(wire.encode_state(state))
-        diag_pubs[k].put(wire.encode_diag(diag))
+        emulator.publish(state, diag)
         published[k] += 1
         i += 1
         next_slot += slot_s
     elapsed = time.monotonic() - started
-    for pub in (*state_pubs.values(), *diag_pubs.values()):
-        pub.undeclare()  # type: ignore[no-untyped-call]  # zenoh's stubs leave it untyped
-    session.close()  # type: ignore[no-untyped-call]
+    emulator.close()
     report = {"published": dict(published), "late_slots": late, "elapsed_s": elapsed}
     print(json.dumps(report), flush=True)
     return 0
@@ -409,8 +392,7 @@ def run_bench(args: argparse.Namespace) -> int:
     n = args.n
     scenario = bench_scenario(n)
     swarm = f"bench-{uuid.uuid4().hex[:8]}"
-    lat, lon, alt = scenario.geo.origin
-    origin = frames.GeoPoint(lat, lon, alt)
+    origin = frames.GeoPoint(*scenario.geo.origin)
     print(f"machine: {os.cpu_count()} cores, load average {load_average()} (before the run)")
     rates = (
         f"position and attitude at {AGENT_STREAM_HZ:g} Hz as the agents ask"
@@ -431,15 +413,9 @@ def run_bench(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
         workdir = Path(tmp)
         starts = initial_states(scenario, args.seed)[:, :2]
-        positions_file = workdir / "positions.txt"
-        positions_file.write_text("".join(f"{e},{nn}\n" for e, nn in starts))
         fleet = stack.enter_context(
-            FleetProcess(
-                ["--n", str(n), "--base-port", "0", "--speedup", "1",
-                 "--home", f"{lat},{lon},{alt}", "--positions", str(positions_file)],
-                new_session=True,
-            )
-        )  # fmt: skip
+            FleetProcess(placed_fleet_args(workdir, origin, starts, 1), new_session=True)
+        )
         assert fleet.proc is not None
         gcs_endpoint = f"tcp/127.0.0.1:{free_port()}"
         bus = CountingBus(
@@ -448,8 +424,7 @@ def run_bench(args: argparse.Namespace) -> int:
         stack.callback(bus.close)
         diags = CountingDiagLog()
         diag_seqs = diags.seqs
-        feed = DiagFeed(bus, swarm, diags)
-        stack.callback(feed.close)
+        feed = DiagFeed(bus, diags)
         gpi_hz = DEFAULT_RATES_HZ[dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT]
         if args.agent_rates:
             agent_rates(fleet.addresses)
@@ -473,10 +448,11 @@ def run_bench(args: argparse.Namespace) -> int:
         )
         publisher_log = stack.enter_context((workdir / "publisher.log").open("w"))
         publisher = subprocess.Popen(
-            [sys.executable, __file__, "--publisher", "--swarm", swarm, "--n", str(n),
-             "--seed", str(args.seed), "--rate", str(AGENT_RATE_HZ),
+            [sys.executable, "-m", "benchmarks.bench_gcs", "--publisher", "--swarm", swarm,
+             "--n", str(n), "--seed", str(args.seed), "--rate", str(AGENT_RATE_HZ),
              "--listen", f"tcp/127.0.0.1:{free_port()}", "--connect", gcs_endpoint],
             stdout=subprocess.PIPE, stderr=publisher_log, text=True, start_new_session=True,
+            cwd=ROOT,  # where `-m benchmarks.bench_gcs` resolves
         )  # fmt: skip
 
         def kill_publisher() -> None:  # on any early exit; stop_publisher ends it normally

@@ -8,7 +8,7 @@ GCS) and then the same scenario and seed in process twice: on the paper's ideal 
 (`swarm-gcs sim` as shipped) and on the SITL's vehicle with the agent's velocity-lag model
 (`[sim] vehicle = "sitl"`), which is what the live run flies. One line per run.
 
-    .venv/bin/python benchmarks/bench_live.py [--seeds 0 1] [--case s1_n5:5 s2_n10:2]
+    .venv/bin/python -m benchmarks.bench_live [--seeds 0 1] [--case s1_n5:5 s2_n10:2]
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from gcs.scenario import load_scenario, on_sitl_vehicle
+from agent.scenario import load_scenario, on_sitl_vehicle
 from gcs.sim import simulate
 
 ROOT = Path(__file__).resolve().parents[1]

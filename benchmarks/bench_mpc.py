@@ -1,6 +1,6 @@
 """MPC solve time per tick, per QP back-end, on a shipped scenario flown in-process.
 
-    python benchmarks/bench_mpc.py [--scenario configs/scenarios/s2_n10.toml] [--seed 0]
+    python -m benchmarks.bench_mpc [--scenario configs/scenarios/s2_n10.toml] [--seed 0]
                                    [--solvers daqp osqp]
 
 Prints, per solver: the solver's own solve time (p50 / p99 / max, ms), the whole agent tick
@@ -15,7 +15,7 @@ import dataclasses
 import time
 from pathlib import Path
 
-from gcs.scenario import load_scenario
+from agent.scenario import load_scenario
 from gcs.sim import simulate
 
 

@@ -1,6 +1,6 @@
 """Every shipped scenario over 10 seeds in the in-process simulator, against issue 2's bars.
 
-    python benchmarks/bench_scenarios.py [--seeds 10] [--jobs 2] [--out runs/bench]
+    python -m benchmarks.bench_scenarios [--seeds 10] [--jobs 2] [--out runs/bench]
                                          [--sitl-vehicle LAG DELAY [--compensate-delay]]
                                          [--scenario NAME ...]
 
@@ -20,7 +20,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from gcs.scenario import load_scenario, on_sitl_vehicle, shipped_scenarios
+from agent.scenario import load_scenario, on_sitl_vehicle, shipped_scenarios
 from gcs.sim import simulate
 
 

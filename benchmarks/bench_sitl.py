@@ -4,7 +4,7 @@ Each case starts a fleet process streaming to one listening ground-station socke
 so every message is really built, encoded and sent. CPU is read from /proc/<pid>/stat over a
 measuring window after a warm-up; the simulated-time rate from vehicle 1's time_boot_ms.
 
-    .venv/bin/python benchmarks/bench_sitl.py [--window 10]
+    .venv/bin/python -m benchmarks.bench_sitl [--window 10]
 """
 
 from __future__ import annotations
@@ -15,8 +15,9 @@ import socket
 import time
 from dataclasses import dataclass
 
-from sitl.mav import MavCodec, dialect
-from sitl.testing import FleetProcess
+from agent.mavlink.codec import MavCodec, dialect
+from sitl.process import FleetProcess
+from tests.support.fleet import fleet_args
 
 _TICKS = os.sysconf("SC_CLK_TCK")
 _GPI = dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
@@ -46,7 +47,7 @@ def run_case(n: int, speedup: float, warmup_s: float, window_s: float) -> Result
     listener.settimeout(0.2)
     port = listener.getsockname()[1]
     codec = MavCodec(255, 190)
-    args = ["--n", str(n), "--base-port", "0", "--speedup", str(speedup)]
+    args = fleet_args(n, speedup)
     args += ["--out", f"udp:127.0.0.1:{port}"]
     with FleetProcess(args) as fleet:
         assert fleet.proc is not None

@@ -4,7 +4,7 @@
     swarm-gcs figures DIR
     swarm-gcs packing [--sizes 5 10 20 30 50] [--seeds K] [--out DIR]
     swarm-gcs run SCENARIO.toml [--seed S] [--out DIR] [--speedup K] [--viewer | --connect URL]
-                  [--attach CONN ...] [--json]
+                  [--attach CONN ...] [--agent-arg=ARG ...] [--json]
 
 Exit codes: 0 job finished (for `run`: mission complete, the swarm arrived); 2 bad input
 (unreadable or invalid scenario, bad flags); `run` only: 3 aborted by the user (Ctrl-C or
@@ -20,7 +20,6 @@ import argparse
 import dataclasses
 import json
 import math
-import statistics
 import sys
 import tomllib
 from collections.abc import Sequence
@@ -30,9 +29,16 @@ from typing import Any
 
 from tqdm import tqdm
 
-from agent import wire
+from agent.bus import wire
 from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass
-from gcs.scenario import Scenario, load_defaults, load_scenario
+from agent.scenario import (
+    AgentOptions,
+    Scenario,
+    load_defaults,
+    load_scenario,
+    refused_agent_arg,
+)
+from gcs.summary import RunSummary, aggregate
 
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
@@ -55,9 +61,9 @@ def run_name(scenario: Scenario, seed: int) -> str:
     return f"{scenario.name}_seed{seed}"
 
 
-def _fly_one(job: tuple[Scenario, int, Path | None]) -> dict[str, Any]:
+def _fly_one(job: tuple[Scenario, int, Path | None]) -> RunSummary:
     """One recorded run (top-level so worker processes can run it)."""
-    from gcs.recorder import RunRecorder
+    from gcs.record import RunRecorder
     from gcs.sim import simulate
 
     scenario, seed, out_dir = job
@@ -68,54 +74,6 @@ def _fly_one(job: tuple[Scenario, int, Path | None]) -> dict[str, Any]:
         summary = simulate(scenario, seed, recorder).summary
     summary["recording"] = path.name
     return summary
-
-
-def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """Counts summed, worst cases and medians over a list of run summaries."""
-
-    def values(key: str) -> list[float]:
-        return [
-            float(r[key]) for r in runs if r.get(key) is not None and math.isfinite(float(r[key]))
-        ]
-
-    def median(key: str) -> float | None:
-        data = values(key)
-        return statistics.median(data) if data else None
-
-    def extreme(key: str, pick: Any) -> float | None:
-        data = values(key)
-        return pick(data) if data else None
-
-    solve = [r["mpc_solve_ms"] for r in runs]
-    d_mean = values("d_mean_final_m")
-    return {
-        "runs": len(runs),
-        "arrived": sum(bool(r["arrived"]) for r in runs),
-        "all_arrived": all(bool(r["arrived"]) for r in runs),
-        "collisions_uav": sum(int(r["collisions_uav"]) for r in runs),
-        "collisions_obstacle": sum(int(r["collisions_obstacle"]) for r in runs),
-        "min_separation_m": extreme("min_separation_m", min),
-        "min_obstacle_clearance_m": extreme("min_obstacle_clearance_m", min),
-        "time_to_target_s": {
-            "median": median("time_to_target_s"),
-            "max": extreme("time_to_target_s", max),
-        },
-        "d_mean_final_m": {
-            "median": statistics.median(d_mean) if d_mean else None,
-            "min": min(d_mean) if d_mean else None,
-            "max": max(d_mean) if d_mean else None,
-        },
-        "max_subswarms": max((int(r["max_subswarms"]) for r in runs), default=0),
-        "qp_slack_ticks": sum(int(r["qp_slack_ticks"]) for r in runs),
-        "fallback_ticks": sum(int(r["fallback_ticks"]) for r in runs),
-        "mpc_solve_ms": {
-            "p50": statistics.median(s["p50"] for s in solve) if solve else None,
-            "p99": max((s["p99"] for s in solve), default=None),
-            "max": max((s["max"] for s in solve), default=None),
-        },
-        "real_time_factor": median("real_time_factor"),
-        **{key: median(key) for key in ("safety", "order", "union", "connectivity")},
-    }
 
 
 def parameter_overrides(assignments: Sequence[str]) -> dict[str, Any]:
@@ -141,6 +99,19 @@ def with_overrides(scenario: Scenario, overrides: dict[str, Any]) -> Scenario:
     return dataclasses.replace(scenario, params=params)
 
 
+def with_agent_args(scenario: Scenario, extra: Sequence[str]) -> Scenario:
+    """The scenario with `--agent-arg` values appended to its `[agent] args`, refused like
+    those (the launcher's wiring flags)."""
+    for arg in extra:
+        why = refused_agent_arg(arg)
+        if why is not None:
+            raise ConfigError(f"--agent-arg={arg!r} is refused: {why}")
+    if not extra:
+        return scenario
+    agent = AgentOptions(args=(*scenario.agent.args, *extra))
+    return dataclasses.replace(scenario, agent=agent)
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     overrides = parameter_overrides(args.set)
     if args.solver:
@@ -163,7 +134,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     seeds = [args.seed + k for k in range(args.runs)]
     jobs = [(scenario, seed, None if args.no_record else out_dir) for seed in seeds]
-    runs: list[dict[str, Any]] = []
+    runs: list[RunSummary] = []
     progress = tqdm(total=len(jobs), desc=scenario.name, unit="run", disable=len(jobs) < 2)
     if args.jobs > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(max_workers=min(args.jobs, len(jobs))) as pool:
@@ -235,7 +206,8 @@ def cmd_packing(args: argparse.Namespace) -> int:
 
 
 def cmd_certs(args: argparse.Namespace) -> int:
-    from gcs.certs import GCS_MEMBER, agent_member, make_swarm_certificates
+    from agent.bus.access import GCS_MEMBER, agent_member
+    from gcs.certs import make_swarm_certificates
 
     if not 0 <= args.agents <= wire.MAX_AGENT_ID:
         raise ConfigError(f"--agents must lie within [0, {wire.MAX_AGENT_ID}], got {args.agents}")
@@ -261,9 +233,9 @@ def cmd_certs(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from gcs.live import run_live
-    from gcs.recorder import SinkFactory, check_viewer_url, viewer_sinks
+    from gcs.record import SinkFactory, check_viewer_url, viewer_sinks
 
-    scenario = load_scenario(Path(args.scenario))
+    scenario = with_agent_args(load_scenario(Path(args.scenario)), args.agent_arg)
     if not (math.isfinite(args.speedup) and args.speedup > 0.0):
         raise ConfigError("--speedup must be a positive number")
     n = scenario.swarm.n
@@ -293,7 +265,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     # With --json stdout carries only the summary; the live status goes to stderr.
     status = sys.stderr if args.json else sys.stdout
 
-    def write(summary: dict[str, Any]) -> None:
+    def write(summary: RunSummary) -> None:
         result = {"runs": [summary], "aggregate": aggregate([summary])}
         summary_path.write_text(json.dumps(result, indent=2) + "\n")
         if args.json:
@@ -422,9 +394,17 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="+",
         metavar="CONN",
         help="fly these vehicles instead of starting sitl-fleet: one MAVLink connection per "
-        "vehicle (vehicle k = the k-th, e.g. udpout:127.0.0.1:5760); the GCS watches "
-        "udpout: ones over its own link, others through their agent's state on the bus",
+        "vehicle (vehicle k = the k-th, e.g. tcp:127.0.0.1:5760 for ArduPilot SITL instance 0, "
+        "udpout:127.0.0.1:5760 for a sitl-fleet vehicle); the GCS watches udpout: ones over "
+        "its own link, others through their agent's state on the bus",
     )
+    run.add_argument(
+        "--agent-arg", action="append", default=[], metavar="ARG",
+        help="an extra swarm-agent argument for every agent, after the scenario's [agent] "
+        "args (repeatable; write options as --agent-arg=--abort-action --agent-arg=land); "
+        "the launcher's own --id, --mavlink, --swarm, --target-system, --mission and "
+        "--zenoh-* are refused",
+    )  # fmt: skip
     run.add_argument("--json", action="store_true", help="also print the summary on stdout")
     run.set_defaults(handler=cmd_run)
     return parser

@@ -1,6 +1,6 @@
 """PNG figures of recorded runs, drawn as in the paper (Bassolillo et al. 2020, figs. 6-31).
 
-`write_figures(run_dir)` reads every `*.rrd` in `run_dir` (through `gcs.recorder.load_run`), plus
+`write_figures(run_dir)` reads every `*.rrd` in `run_dir` (through `gcs.record.load_run`), plus
 `summary.json` and `packing.json` when present, and writes:
 
 - per run `<run>_trajectories.png`, `<run>_snapshots.png`, `<run>_distances_uav<id>.png` (from
@@ -30,7 +30,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 from numpy.typing import NDArray
 
-from gcs.recorder import RunData, load_run
+from gcs.record import RunData, load_run
 from gcs.trace import BoolArray, FloatArray, IntArray
 
 _log = logging.getLogger(__name__)

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from agent import frames
-from gcs.scenario import Scenario, initial_states
+from agent.scenario import Scenario, initial_states
 from sitl.process import FleetProcess
 
 GCS_SLOT = 0
@@ -63,7 +63,8 @@ class SwarmLauncher:
     ) -> None:
         """mission_path: passed to the agents as --mission; None: they wait for it on the bus.
         attach: one MAVLink connection per vehicle (vehicle k = the k-th); no fleet is started.
-        fleet_args: extra sitl-fleet arguments, e.g. ("--autopilot", "px4")."""
+        agent_args: extra swarm-agent arguments for every agent, before the scenario's
+        `[agent] args`; fleet_args: extra sitl-fleet arguments, e.g. ("--autopilot", "px4")."""
         self.workdir, self.swarm, self.scenario = workdir, swarm, scenario
         self.speedup, self.seed, self.mission_path = speedup, seed, mission_path
         self.agent_args = tuple(agent_args)
@@ -135,11 +136,13 @@ class SwarmLauncher:
         for k in range(1, self.n + 1):
             self.start_agent(k, (target_systems or {}).get(k))
 
-    def start_agent(self, k: int, target_system: int | None = None) -> None:
+    def agent_command(self, k: int, target_system: int | None = None) -> list[str]:
+        """The command line of agent k: the launcher's own wiring (id, vehicle link, swarm, bus
+        endpoints, mission), then the caller's `agent_args`, then the scenario's `[agent] args`
+        (so where argparse takes the last value, the operator's wins)."""
         args = [
             sys.executable, "-m", "agent.cli", "--id", str(k), "--mavlink", self.connections[k],
             "--swarm", self.swarm, "--zenoh-listen", self.endpoint(k), "--log-level", "INFO",
-            *self.agent_args,
         ]  # fmt: skip
         if target_system is not None and target_system != k:
             args += ["--target-system", str(target_system)]
@@ -148,6 +151,10 @@ class SwarmLauncher:
         for j in range(self.n + 1):
             if j != k:
                 args += ["--zenoh-connect", self.endpoint(j)]
+        return [*args, *self.agent_args, *self.scenario.agent.args]
+
+    def start_agent(self, k: int, target_system: int | None = None) -> None:
+        args = self.agent_command(k, target_system)
         if not self.agents:
             # Registered after the fleet, so it runs first on close: agents end before vehicles.
             self._stack.callback(self.stop_agents)

@@ -12,11 +12,11 @@ from typing import Any
 import numpy as np
 
 from agent.guidance.params import GuidanceParams
+from agent.scenario import Scenario, SwarmSpec
+from agent.vehicle import VehicleLimits
 from gcs.metrics import packing_density
-from gcs.scenario import Scenario, SwarmSpec
 from gcs.sim import simulate
 from gcs.trace import MissionGeometry, SwarmFrame
-from sitl.model import VehicleLimits
 
 SETTLE_S = 100.0
 """Time given to an out-of-formation start to settle into the mesh before measuring."""

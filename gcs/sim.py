@@ -1,13 +1,15 @@
-"""The in-process simulator: every agent's guidance tick against the eq. 1 fleet model, with the
-bus and the sockets left out, measured and optionally recorded.
+"""The in-process simulator: every agent's own decision step against a simulated fleet, with
+the sockets left out, measured and optionally recorded.
 
-The vehicles fly eq. 1 with the guidance inputs applied exactly (the paper's ideal flight
-control), or, with `[sim] vehicle = "sitl"`, the built-in SITL's closed loop following each
-agent's velocity setpoints after an actuation delay, as the vehicles of a live run do.
-
-Each agent decides from what it has heard of the others. By default every agent hears every
-other's latest state (one shared triangulation then serves all); a communication range, a
-latency and a loss probability can be set per scenario, and each agent then builds its own.
+Each agent is what the agent process runs: its `Guidance` (the guidance tick, the setpoint
+shaping, the failure fallback) deciding from its own `PeerTable`, which a simulated bus fills
+with the others' states as the Zenoh bus would (after a latency, within a communication range,
+with random loss, all per scenario; by default every state reaches everyone at once). A peer
+not heard from is extrapolated along its last velocity, flagged stale after `PEER_STALE_S` and
+forgotten after `PEER_DROP_S`, exactly as on board. The fleet is a `sitl.plant.FleetPlant`: the
+paper's ideal vehicle (eq. 1 with the inputs applied exactly), or with `[sim] vehicle = "sitl"`
+the built-in SITL's closed loop following each agent's velocity setpoints after an actuation
+delay, as the vehicles of a live run do.
 """
 
 from __future__ import annotations
@@ -15,32 +17,31 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.guidance.mpc import SolveStatus, TrackingMpc
+from agent.bus.wire import StateMessage
+from agent.decision import Decision, Guidance
+from agent.guidance.qp import SolveStatus
 from agent.guidance.saa import Topology, d_mean, swarm_topology
-from agent.guidance.setpoint import SetpointShaper
-from agent.guidance.tick import Mission, TickResult, agent_tick
+from agent.mission import MissionSpec
+from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerTable
+from agent.scenario import Scenario, initial_states
+from agent.vehicle import HEADING, SPEED
 from gcs.metrics import RunMetrics
-from gcs.scenario import Scenario, initial_states
+from gcs.summary import RunSummary, run_summary
 from gcs.trace import MissionGeometry, SwarmFrame
-from sitl.model import HEADING, SPEED, step_fleet_traced
-from sitl.plant import SetpointFleet
+from sitl.plant import FleetPlant, IdealFleet, SetpointFleet
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-PEER_TIMEOUT_S = 1.0
-"""A peer not heard from for this long is forgotten by the agent (sim knowledge model)."""
 PHYSICS_SUBSTEP_S = 0.02
 """Fleet integration step (50 Hz); separation is checked at every sub-step."""
-FINAL_WINDOW_S = 10.0
-"""d_mean_final_m averages eq. 30 over this last stretch of the run."""
 
 
 class FrameSink(Protocol):
@@ -51,9 +52,23 @@ class FrameSink(Protocol):
     def log_frame(self, frame: SwarmFrame) -> None: ...
 
 
+@dataclass(frozen=True)
+class Measured:
+    """A vehicle's measured horizontal state, as its agent reads it from telemetry."""
+
+    x: float
+    y: float
+    vx: float
+    vy: float
+    speed: float
+    heading: float
+
+
 @dataclass
-class Knowledge:
-    """What each agent has heard of the others: last state and when it was heard."""
+class SimBus:
+    """The bus between the simulated agents: every agent's state, broadcast each tick, reaches
+    the others `delay_ticks` later if they are within `comm_range_m` and the message is not
+    lost (independently per receiver, with `loss_probability`)."""
 
     n: int
     comm_range_m: float
@@ -62,43 +77,26 @@ class Knowledge:
     rng: np.random.Generator
 
     def __post_init__(self) -> None:
-        self.heard = np.zeros((self.n, self.n, 4))
-        self.heard_at = np.full((self.n, self.n), -math.inf)
-        self.history: deque[FloatArray] = deque(maxlen=self.delay_ticks + 1)
+        self._sent: deque[list[StateMessage]] = deque(maxlen=self.delay_ticks + 1)
 
-    @property
-    def perfect(self) -> bool:
-        return (
-            math.isinf(self.comm_range_m) and self.delay_ticks == 0 and self.loss_probability == 0.0
-        )
-
-    def deliver(self, time_s: float, states: FloatArray) -> None:
-        """Messages broadcast delay_ticks ago arrive now, if in range and not lost."""
-        self.history.append(states.copy())
-        if len(self.history) <= self.delay_ticks:
+    def deliver(self, broadcast: list[StateMessage]) -> Iterator[tuple[int, StateMessage]]:
+        """Send this tick's states; (receiver row, state) of what arrives now."""
+        self._sent.append(broadcast)
+        if len(self._sent) <= self.delay_ticks:
             return
-        sent = self.history[0]
-        distance = np.linalg.norm(sent[:, None, :2] - sent[None, :, :2], axis=2)
-        received = distance <= self.comm_range_m
+        sent = self._sent[0]
+        xy = np.array([(m.x, m.y) for m in sent])
+        received = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=2) <= self.comm_range_m
         if self.loss_probability > 0.0:
             received &= self.rng.random((self.n, self.n)) >= self.loss_probability
-        receiver, sender = np.nonzero(received)
-        self.heard[receiver, sender] = sent[sender]
-        self.heard_at[receiver, sender] = time_s
-
-    def view(self, i: int, time_s: float, states: FloatArray) -> tuple[IntArray, FloatArray]:
-        """Rows of the agents i knows (itself included, first) and their (x, y, V, psi)."""
-        fresh = self.heard_at[i] >= time_s - PEER_TIMEOUT_S
-        fresh[i] = False
-        rows = np.concatenate(([i], np.flatnonzero(fresh))).astype(np.int64)
-        known = self.heard[i, rows].copy()
-        known[0] = states[i]  # an agent always knows its own measured state
-        return rows, known
+        np.fill_diagonal(received, False)
+        for receiver, sender in zip(*np.nonzero(received), strict=True):
+            yield int(receiver), sent[sender]
 
 
 @dataclass(frozen=True)
 class RunOutcome:
-    summary: dict[str, Any]
+    summary: RunSummary
     final_states: FloatArray
 
 
@@ -114,17 +112,6 @@ def mission_geometry(scenario: Scenario) -> MissionGeometry:
     )
 
 
-def percentiles_ms(samples: list[float]) -> dict[str, float]:
-    if not samples:
-        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
-    data = np.asarray(samples)
-    return {
-        "p50": float(np.percentile(data, 50)),
-        "p99": float(np.percentile(data, 99)),
-        "max": float(data.max()),
-    }
-
-
 def simulate(
     scenario: Scenario,
     seed: int,
@@ -136,29 +123,23 @@ def simulate(
     params, limits = scenario.params, scenario.vehicle
     n, dt = scenario.swarm.n, params.sample_period_s
     rng = np.random.default_rng(seed)
-    states = initial_states(scenario, seed)
-    mission = Mission(scenario.target_array, scenario.obstacle_array)
-    obstacles = mission.obstacles
-    controllers = [TrackingMpc(params) for _ in range(n)]
-    plant: SetpointFleet | None = None
-    shapers: list[SetpointShaper] = []
+    spec = MissionSpec.from_scenario(scenario)
+    obstacles = spec.mission.obstacles
+    agents = [Guidance(i + 1, spec) for i in range(n)]
+    peers = [PeerTable(i + 1, PEER_STALE_S, PEER_DROP_S) for i in range(n)]
+    physics_dt = dt / max(1, round(dt / PHYSICS_SUBSTEP_S))
+    plant: FleetPlant
     if scenario.sim.vehicle == "sitl":
         plant = SetpointFleet(
-            states, limits, scenario.geo.altitude_m, scenario.sim.actuation_delay_s
-        )
-        shapers = [
-            SetpointShaper(
-                dt, params.speed_max_mps, params.velocity_lag_s, params.accel_tangential_max_mps2
-            )
-            for _ in range(n)
-        ]
-    knowledge = Knowledge(
-        n,
-        scenario.sim.comm_range_m,
-        round(scenario.sim.latency_s / dt),
-        scenario.sim.loss_probability,
-        rng,
-    )
+            initial_states(scenario, seed), limits, scenario.geo.altitude_m,
+            scenario.sim.actuation_delay_s, physics_dt=physics_dt,
+        )  # fmt: skip
+    else:
+        plant = IdealFleet(initial_states(scenario, seed), limits, physics_dt)
+    bus = SimBus(
+        n, scenario.sim.comm_range_m, round(scenario.sim.latency_s / dt),
+        scenario.sim.loss_probability, rng,
+    )  # fmt: skip
     metrics = RunMetrics(aircraft_radius=params.aircraft_radius_m)
     if sink is not None:
         sink.log_mission(mission_geometry(scenario))
@@ -166,35 +147,31 @@ def simulate(
     solver_ms: list[float] = []
     tick_ms: list[float] = []
     slack_ticks = fallback_ticks = inaccurate_ticks = 0
-    steps_per_tick = max(1, round(dt / PHYSICS_SUBSTEP_S))
     max_ticks = math.floor(scenario.duration_s / dt + 1e-9)
     arrived_at: float | None = None
     started = wall_clock()
+    states = plant.horizontal.copy()
     metrics.observe_positions(states[:, :2], obstacles)
     tick = 0
     for tick in range(max_ticks):
         now = tick * dt
         positions = states[:, :2]
-        truth = swarm_topology(positions, obstacles)
-        knowledge.deliver(now, states)
-        shared = truth if knowledge.perfect else None
-        results: list[TickResult] = []
-        measured = plant.velocities() if plant is not None else None
-        setpoints = np.zeros((n, 2))
+        measured = [_measured(row, v) for row, v in zip(states, plant.velocities(), strict=True)]
+        for receiver, state in bus.deliver(_broadcast(tick, now, measured)):
+            peers[receiver].update(state, now)
+        decisions: list[Decision] = []
         for i in range(n):
             began = wall_clock()
-            base = shapers[i].base(measured[i]) if measured is not None else None
-            result = _tick_one(i, now, states, knowledge, mission, controllers[i], shared, base)
-            if base is not None:
-                setpoints[i] = shapers[i](base, result.solution.accel)
+            decision = agents[i].step(measured[i], peers[i].view(now))
             tick_ms.append(1e3 * (wall_clock() - began))
-            results.append(result)
-            solver_ms.append(result.solution.solver_ms)
-            slack_ticks += result.solution.slack_used
-            fallback_ticks += result.solution.fallback
-            inaccurate_ticks += result.solution.status is SolveStatus.INACCURATE
-        u_speed = np.array([r.u_speed for r in results])
-        u_heading = np.array([r.u_heading for r in results])
+            decisions.append(decision)
+            if decision.result is not None:
+                solution = decision.result.solution
+                solver_ms.append(solution.solver_ms)
+                slack_ticks += solution.slack_used
+                fallback_ticks += solution.fallback
+                inaccurate_ticks += solution.status is SolveStatus.INACCURATE
+        truth = swarm_topology(positions, obstacles)
         swarm_d_mean = d_mean(positions, truth)
         metrics.observe_tick(
             now,
@@ -205,18 +182,13 @@ def simulate(
             swarm_d_mean,
         )
         if sink is not None:
-            sink.log_frame(_frame(now, states, u_speed, u_heading, truth, results, swarm_d_mean))
-        if np.linalg.norm(positions.mean(axis=0) - mission.target) <= scenario.arrival_radius_m:
+            sink.log_frame(_frame(now, states, truth, decisions, swarm_d_mean))
+        if np.linalg.norm(positions.mean(axis=0) - spec.mission.target) <= spec.arrival_radius_m:
             arrived_at = now
             break
-        if plant is not None:
-            plant.command(setpoints)
-            trace = plant.advance(dt)
-            states = plant.horizontal.copy()
-        else:
-            states, trace = step_fleet_traced(
-                states, u_speed, u_heading, limits, dt, dt / steps_per_tick
-            )
+        plant.follow(decisions)
+        trace = plant.advance(dt)
+        states = plant.horizontal.copy()
         metrics.observe_positions(trace, obstacles)
     sim_time = arrived_at if arrived_at is not None else (tick + 1) * dt
     summary = run_summary(
@@ -235,103 +207,58 @@ def simulate(
     return RunOutcome(summary=summary, final_states=states)
 
 
-def run_summary(
-    scenario: Scenario,
-    seed: int,
-    metrics: RunMetrics,
-    *,
-    sim_time_s: float,
-    wall_time_s: float,
-    arrived_at_s: float | None,
-    qp_slack_ticks: int,
-    fallback_ticks: int,
-    qp_inaccurate_ticks: int,
-    solver_ms: list[float],
-    tick_ms: list[float],
-) -> dict[str, Any]:
-    """One run's summary (the `runs` rows of summary.json), shared by the in-process simulator
-    and the live ground station so both report the same keys computed the same way."""
-    return {
-        "scenario": scenario.name,
-        "seed": seed,
-        "n": scenario.swarm.n,
-        "solver": scenario.params.solver,
-        "sim_time_s": sim_time_s,
-        "wall_time_s": wall_time_s,
-        "arrived": arrived_at_s is not None,
-        "time_to_target_s": arrived_at_s,
-        "collisions_uav": len(metrics.collided_pairs),
-        "collisions_obstacle": len(metrics.obstacle_hits),
-        "min_separation_m": _finite_or_none(metrics.min_separation_m),
-        "min_obstacle_clearance_m": _finite_or_none(metrics.min_obstacle_clearance_m),
-        "d_mean_final_m": _finite_or_none(metrics.d_mean_over_last(FINAL_WINDOW_S)),
-        "max_subswarms": metrics.max_subswarms,
-        "qp_slack_ticks": qp_slack_ticks,
-        "fallback_ticks": fallback_ticks,
-        "qp_inaccurate_ticks": qp_inaccurate_ticks,
-        "mpc_solve_ms": percentiles_ms(solver_ms),
-        "agent_tick_ms": percentiles_ms(tick_ms),
-        **metrics.averages(),
-    }
-
-
-def _finite_or_none(value: float) -> float | None:
-    return value if math.isfinite(value) else None
-
-
-def _tick_one(
-    i: int,
-    now: float,
-    states: FloatArray,
-    knowledge: Knowledge,
-    mission: Mission,
-    controller: TrackingMpc,
-    shared: Topology | None,
-    setpoint: FloatArray | None = None,
-) -> TickResult:
-    if shared is not None:
-        return agent_tick(
-            i, states[:, :2], states[:, SPEED], states[:, HEADING], mission, controller, shared,
-            setpoint,
-        )  # fmt: skip
-    rows, known = knowledge.view(i, now, states)
-    result = agent_tick(
-        0, known[:, :2], known[:, SPEED], known[:, HEADING], mission, controller,
-        setpoint_velocity=setpoint,
+def _measured(state: FloatArray, velocity: FloatArray) -> Measured:
+    return Measured(
+        float(state[0]), float(state[1]), float(velocity[0]), float(velocity[1]),
+        float(state[SPEED]), float(state[HEADING]),
     )  # fmt: skip
-    # Report neighbours as fleet rows, not as rows of this agent's private view.
-    return TickResult(
-        result.u_speed,
-        result.u_heading,
-        result.demand,
-        result.solution,
-        rows[result.visible_neighbours],
-        result.threats,
-    )
+
+
+def _broadcast(tick: int, now: float, measured: list[Measured]) -> list[StateMessage]:
+    """Every agent's state message of this tick (the simulated vehicles have no geodetic
+    position: only the mission-frame fields are read by the peers)."""
+    boot_ms = round(1e3 * now)
+    return [_state_message(i + 1, tick + 1, boot_ms, m) for i, m in enumerate(measured)]
+
+
+def _state_message(agent_id: int, seq: int, boot_ms: int, m: Measured) -> StateMessage:
+    return StateMessage(
+        agent_id, seq, boot_ms, m.x, m.y, 0.0, 0.0, 0.0, m.speed, m.heading, m.vx, m.vy,
+        "guiding",
+    )  # fmt: skip
 
 
 def _frame(
     now: float,
     states: FloatArray,
-    u_speed: FloatArray,
-    u_heading: FloatArray,
     truth: Topology,
-    results: list[TickResult],
+    decisions: list[Decision],
     swarm_d_mean: float,
 ) -> SwarmFrame:
+    results = [d.result for d in decisions]
+    n_p = max(
+        (r.solution.predicted_positions.shape[0] for r in results if r is not None), default=1
+    )
+    # A failed tick predicts nothing: its vehicle is drawn where it is.
+    predicted = np.stack(
+        [
+            r.solution.predicted_positions if r is not None else np.tile(states[i, :2], (n_p, 1))
+            for i, r in enumerate(results)
+        ]
+    )
     return SwarmFrame(
         time_s=now,
         positions=states[:, :2].copy(),
         speeds=states[:, SPEED].copy(),
         headings=states[:, HEADING].copy(),
-        u_speed=u_speed,
-        u_heading=u_heading,
+        u_speed=np.array([r.u_speed if r is not None else 0.0 for r in results]),
+        u_heading=np.array([r.u_heading if r is not None else 0.0 for r in results]),
         arcs=truth.arcs,
         arc_visible=truth.visible,
         subswarm=truth.subswarm,
-        predicted=np.stack([r.solution.predicted_positions for r in results]),
-        solve_ms=np.array([r.solution.solver_ms for r in results]),
-        slack_used=np.array([r.solution.slack_used for r in results]),
-        fallback=np.array([r.solution.fallback for r in results]),
+        predicted=predicted,
+        solve_ms=np.array([r.solution.solver_ms if r is not None else 0.0 for r in results]),
+        slack_used=np.array([r is not None and r.solution.slack_used for r in results]),
+        fallback=np.array([r is None or r.solution.fallback for r in results]),
         d_mean_m=swarm_d_mean,
     )

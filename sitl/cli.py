@@ -18,9 +18,9 @@ from types import FrameType
 import numpy as np
 
 from agent import frames
+from agent.mavlink.codec import SigningConfig, parse_key
+from sitl.autopilot import VEHICLE_CLASSES
 from sitl.fleet import FleetConfig, FleetCore, FleetServer, VehicleSpec
-from sitl.mav import SigningConfig, parse_key
-from sitl.vehicle import VEHICLE_CLASSES
 
 DEFAULT_HOME = frames.GeoPoint(-35.363261, 149.165230, 584.0)  # ArduPilot SITL's CMAC field
 

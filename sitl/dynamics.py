@@ -7,7 +7,7 @@ Horizontal motion is the paper's eq. 1 (`sitl.model.step_fleet`) driven by first
 
 where V_sp = |v_sp| and course_sp = atan2 of the horizontal velocity setpoint v_sp (ENU), and
 psi_dot_ff is the rate at which the setpoint itself turns (the vehicle measures it over a stream
-of velocity setpoints, see `sitl.vehicle`); without it the course would lag a turning setpoint
+of velocity setpoints, see `sitl.autopilot`); without it the course would lag a turning setpoint
 by psi_dot * tau_psi. The yaw-rate field of a setpoint turns the body, not the course, as on
 ArduPilot: a fixed LOCAL_NED velocity with a yaw rate flies straight while the body spins.
 A multicopter can accelerate in any direction from a hover, which eq. 1 cannot express, so
@@ -27,22 +27,16 @@ conventions are applied by `agent.frames` at the protocol boundary. Pure: numpy 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-from sitl.model import (
-    HEADING,
-    SPEED,
-    STATE_WIDTH,
-    VehicleLimits,
-    X,
-    Y,
-    step_fleet,
-    velocity_of,
-    wrap_angle,
-)
+from agent.guidance.geometry import wrap_angle
+from agent.vehicle import HEADING, SPEED, STATE_WIDTH, VehicleLimits, X, Y
+from sitl.model import step_fleet, velocity_of
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -102,6 +96,24 @@ class FleetState:
         return int(self.horizontal.shape[0])
 
 
+class CommandRow(NamedTuple):
+    """One vehicle's command for one tick, as its autopilot gives it (mission convention; a
+    NaN target means none, so the rate is flown). The defaults hold still with motors on."""
+
+    vel_east: float = 0.0
+    vel_north: float = 0.0
+    course_rate_ff: float = 0.0
+    alt_target: float = math.nan
+    climb_rate: float = 0.0
+    yaw_target: float = math.nan
+    yaw_rate: float = 0.0
+    motors_on: bool = True
+
+
+MOTORS_OFF = CommandRow(motors_on=False)
+"""The command of a disarmed (or failed) vehicle."""
+
+
 @dataclass
 class FleetCommands:
     """One tick's setpoints for the fleet; NaN in a target means 'no target, use the rate'."""
@@ -128,6 +140,21 @@ class FleetCommands:
             yaw_target=nan.copy(),
             yaw_rate=np.zeros(n),
             motors_on=np.zeros(n, dtype=np.bool_),
+        )
+
+    @classmethod
+    def from_rows(cls, rows: Sequence[CommandRow]) -> FleetCommands:
+        """The fleet's commands from one row per vehicle (at least one), in vehicle order."""
+        ve, vn, ff, alt, climb, yaw_t, yaw_rate, motors = zip(*rows, strict=True)
+        return cls(
+            vel_east=np.asarray(ve, dtype=np.float64),
+            vel_north=np.asarray(vn, dtype=np.float64),
+            course_rate_ff=np.asarray(ff, dtype=np.float64),
+            alt_target=np.asarray(alt, dtype=np.float64),
+            climb_rate=np.asarray(climb, dtype=np.float64),
+            yaw_target=np.asarray(yaw_t, dtype=np.float64),
+            yaw_rate=np.asarray(yaw_rate, dtype=np.float64),
+            motors_on=np.asarray(motors, dtype=np.bool_),
         )
 
 

@@ -22,15 +22,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent import frames
+from agent.mavlink.codec import MavCodec, Message, SigningConfig
+from agent.vehicle import HEADING
 from sitl import dynamics
-from sitl.mav import MavCodec, Message, SigningConfig
-from sitl.model import HEADING
-from sitl.vehicle import VEHICLE_CLASSES, CommandRow, Outbox
+from sitl.autopilot import VEHICLE_CLASSES, Outbox
+from sitl.dynamics import MOTORS_OFF, CommandRow
 
 log = logging.getLogger(__name__)
 
 Address = tuple[str, int]
-_IDLE_ROW: CommandRow = (0.0, 0.0, 0.0, math.nan, 0.0, math.nan, 0.0, False)
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ class FleetConfig:
     """Wall seconds of silence after which a client stops getting telemetry."""
     max_clients: int = 16
     autopilot: str = "ardupilot"
-    """The vehicles' personality: "ardupilot" (Copter) or "px4" (see `sitl.vehicle`)."""
+    """The vehicles' personality: "ardupilot" (Copter) or "px4" (see `sitl.autopilot`)."""
 
     def __post_init__(self) -> None:
         if not self.vehicles:
@@ -158,23 +158,13 @@ class FleetCore:
         for i, vehicle in enumerate(self.vehicles):
             try:
                 row = vehicle.control(self.snapshot(i), self.now_s)
-                if len(row) != len(_IDLE_ROW):
+                if len(row) != len(CommandRow._fields):
                     raise ValueError(f"command row of length {len(row)}")
                 rows.append(row)
             except Exception:
                 self._fault(i, "control")
-                rows.append(_IDLE_ROW)
-        cols = list(zip(*rows, strict=True))
-        cmd = dynamics.FleetCommands(
-            vel_east=np.asarray(cols[0], dtype=np.float64),
-            vel_north=np.asarray(cols[1], dtype=np.float64),
-            course_rate_ff=np.asarray(cols[2], dtype=np.float64),
-            alt_target=np.asarray(cols[3], dtype=np.float64),
-            climb_rate=np.asarray(cols[4], dtype=np.float64),
-            yaw_target=np.asarray(cols[5], dtype=np.float64),
-            yaw_rate=np.asarray(cols[6], dtype=np.float64),
-            motors_on=np.asarray(cols[7], dtype=np.bool_),
-        )
+                rows.append(MOTORS_OFF)
+        cmd = dynamics.FleetCommands.from_rows(rows)
         self.state = self._contain(dynamics.step(self.state, cmd, self.model, self.dt))
         self.ticks += 1
         self.now_s = self.ticks * self.dt

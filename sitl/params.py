@@ -17,9 +17,9 @@ import struct
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
+from agent.mavlink.codec import dialect
+from agent.vehicle import VehicleLimits
 from sitl.dynamics import Gains
-from sitl.mav import dialect
-from sitl.model import VehicleLimits
 
 
 @dataclass(frozen=True)

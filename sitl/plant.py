@@ -1,24 +1,83 @@
-"""The built-in SITL's closed loop without MAVLink: a fleet airborne at one altitude, flown by
-streams of horizontal velocity setpoints, each taking effect after an actuation delay.
+"""The fleets the in-process simulator flies, behind one interface (`FleetPlant`): each takes the
+agents' decisions and flies them for one period.
 
-This is what the in-process simulator flies when a scenario asks for the SITL's vehicle
-(`[sim] vehicle = "sitl"`): the same `sitl.dynamics` response and the same treatment of a
-turning setpoint stream as `sitl.vehicle` in GUIDED, so a live run's flight can be reproduced
-deterministically and fast. The delay stands for the wall-clock latency of the live chain
-(telemetry -> agent -> setpoint), which a SITL running K times faster sees K times longer.
+`IdealFleet` is the paper's ideal flight control: eq. 1 with each agent's (u_V, u_psi) applied
+exactly. `SetpointFleet` is the built-in SITL's closed loop without MAVLink (`[sim] vehicle =
+"sitl"`): a fleet airborne at one altitude, flown by streams of horizontal velocity setpoints,
+each taking effect after an actuation delay, with the same `sitl.dynamics` response and the same
+treatment of a turning setpoint stream as the SITL's autopilots in GUIDED, so a live run's
+flight can be reproduced deterministically and fast. The delay stands for the wall-clock
+latency of the live chain (telemetry -> agent -> setpoint), which a SITL running K times faster
+sees K times longer.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.decision import Decision
+from agent.vehicle import STATE_WIDTH, VehicleLimits
 from sitl import dynamics
-from sitl.model import STATE_WIDTH, VehicleLimits, velocity_of
+from sitl.model import step_fleet_traced, velocity_of
 
 FloatArray = NDArray[np.float64]
+
+
+class FleetPlant(Protocol):
+    """N vehicles flown by their agents' decisions."""
+
+    @property
+    def horizontal(self) -> FloatArray:
+        """(N, 4) east, north, speed, course now."""
+        ...
+
+    def velocities(self) -> FloatArray:
+        """(N, 2) measured velocity, east and north."""
+        ...
+
+    def follow(self, decisions: Sequence[Decision]) -> None:
+        """Take one decision per vehicle, to fly from now on."""
+        ...
+
+    def advance(self, duration_s: float) -> FloatArray:
+        """Fly for duration_s; the (S, N, 2) positions at every physics step."""
+        ...
+
+
+class IdealFleet:
+    """The paper's ideal vehicle: eq. 1 with the inputs (u_V, u_psi) applied exactly, within the
+    vehicle's limits. A decision without a guidance result (the tick failed) brakes."""
+
+    def __init__(self, states: FloatArray, limits: VehicleLimits, physics_dt: float) -> None:
+        self.limits, self.physics_dt = limits, physics_dt
+        self._states = np.array(states, dtype=np.float64)
+        n = self._states.shape[0]
+        self._u_speed, self._u_heading = np.zeros(n), np.zeros(n)
+
+    @property
+    def horizontal(self) -> FloatArray:
+        return self._states
+
+    def velocities(self) -> FloatArray:
+        return velocity_of(self._states)
+
+    def follow(self, decisions: Sequence[Decision]) -> None:
+        for i, d in enumerate(decisions):
+            r = d.result
+            self._u_speed[i] = self.limits.accel_min_mps2 if r is None else r.u_speed
+            self._u_heading[i] = 0.0 if r is None else r.u_heading
+
+    def advance(self, duration_s: float) -> FloatArray:
+        self._states, trace = step_fleet_traced(
+            self._states, self._u_speed, self._u_heading, self.limits, duration_s,
+            self.physics_dt,
+        )  # fmt: skip
+        return trace
 
 
 class SetpointFleet:
@@ -65,6 +124,9 @@ class SetpointFleet:
     def velocities(self) -> FloatArray:
         """(N, 2) measured velocity, east and north."""
         return velocity_of(self.state.horizontal)
+
+    def follow(self, decisions: Sequence[Decision]) -> None:
+        self.command(np.array([(d.v_east, d.v_north) for d in decisions]))
 
     def command(self, setpoints: FloatArray) -> None:
         """Send one velocity setpoint per vehicle now; each takes effect after the delay."""

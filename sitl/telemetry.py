@@ -13,8 +13,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from agent import frames
+from agent.mavlink.codec import Message, dialect
 from sitl.dynamics import Snapshot
-from sitl.mav import Message, dialect
 
 # Sensors the vehicle has, all enabled. No fence is present, but its health bit is set as on
 # ArduPilot (healthy = not breached): MAVProxy reports a breach when that bit drops.

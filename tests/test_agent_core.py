@@ -10,28 +10,26 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent import frames, wire
+from agent import frames
+from agent.bus import wire
 from agent.cli import CliError, build_parser, config_from_args, main
+from agent.decision import Guidance
 from agent.guidance.setpoint import SetpointShaper, altitude_hold_climb_rate, state_after_delay
-from agent.loop import Guidance, MissionSpec, OverrideWatch, tick_phase_ms
-from agent.mavlink_link import (
+from agent.loop import OverrideWatch, tick_phase_ms
+from agent.mavlink.codec import dialect
+from agent.mavlink.link import Heartbeat
+from agent.mavlink.messages import (
     VELOCITY_YAW_RATE_MASK,
-    Autopilot,
-    FlightMode,
-    Heartbeat,
     PositionFix,
-    custom_mode,
-    dialect,
     own_state,
     position_fix,
-    set_mode_params,
     velocity_setpoint,
 )
+from agent.mavlink.modes import Autopilot, FlightMode, custom_mode, set_mode_params
+from agent.mission import MissionSpec
 from agent.peers import PeerTable
-from gcs.scenario import load_scenario
-
-ORIGIN = frames.GeoPoint(40.8518, 14.2681, 0.0)
-SCENARIO = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / "s1_n3.toml"
+from agent.scenario import Scenario
+from tests.support.scenarios import ORIGIN, S1_N3
 
 
 def gpi(east: float, north: float, v_east: float, v_north: float, hdg_cdeg: int = 0) -> object:
@@ -156,8 +154,8 @@ def test_peer_table_predicts_then_drops() -> None:
 
 
 @pytest.fixture(scope="module")
-def spec() -> MissionSpec:
-    return MissionSpec.from_scenario(load_scenario(SCENARIO))
+def spec(s1_n3: Scenario) -> MissionSpec:
+    return MissionSpec.from_scenario(s1_n3)
 
 
 def test_mission_wire_round_trip(spec: MissionSpec) -> None:
@@ -214,7 +212,7 @@ def test_cli_refuses_bad_flags(capsys: pytest.CaptureFixture[str], tmp_path: Pat
 
 
 def test_cli_builds_config() -> None:
-    args_base = ["--id", "3", "--mavlink", "udpout:127.0.0.1:5780", "--mission", str(SCENARIO)]
+    args_base = ["--id", "3", "--mavlink", "udpout:127.0.0.1:5780", "--mission", str(S1_N3)]
     args = build_parser().parse_args(
         [*args_base, "--zenoh-listen", "tcp/127.0.0.1:7001", "--zenoh-connect",
          "tcp/127.0.0.1:7002", "--abort-action", "rtl"]
@@ -262,3 +260,17 @@ def test_override_counts_only_after_guided_mode_was_seen() -> None:
     assert not watch.taken(Heartbeat(Autopilot.PX4, hold, True, 0.0))  # an older heartbeat
     assert not watch.taken(Heartbeat(Autopilot.PX4, guided, True, 1.0))
     assert watch.taken(Heartbeat(Autopilot.PX4, hold, True, 2.0))
+
+
+def test_cli_vehicle_response_defaults_leave_the_missions_values() -> None:
+    """Without --velocity-lag / --actuation-delay the agent flies the mission's velocity_lag_s
+    and actuation_delay_s (from the scenario or the bus); given, they replace them."""
+    base = ["--id", "1", "--mavlink", "udpout:127.0.0.1:5760", "--mission", str(S1_N3)]
+    config = config_from_args(build_parser().parse_args(base))
+    assert config.velocity_lag_s is None and config.actuation_delay_s is None
+    tuned = config_from_args(
+        build_parser().parse_args([*base, "--velocity-lag", "0.4", "--actuation-delay", "0"])
+    )
+    assert tuned.velocity_lag_s == pytest.approx(0.4) and tuned.actuation_delay_s == 0.0
+    ideal = config_from_args(build_parser().parse_args([*base, "--velocity-lag", "0"]))
+    assert ideal.velocity_lag_s == 0.0  # 0 is a value (an ideal vehicle), not "not given"

@@ -15,18 +15,20 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agent import frames, wire
-from agent.bus import Bus, BusSettings
-from agent.loop import MissionSpec
-from agent.mavlink_link import position_hold_setpoint
-from agent.testing import SwarmRun, flood, free_port
-from gcs.scenario import Scenario, load_scenario
-from sitl.mav import dialect
-from sitl.vehicle import Mode
+from agent import frames
+from agent.bus import Bus, BusSettings, wire
+from agent.mavlink.codec import dialect
+from agent.mavlink.messages import position_hold_setpoint
+from agent.mavlink.modes import CopterMode as Mode
+from agent.mission import MissionSpec
+from agent.scenario import Scenario
+from gcs.launch import free_port
+from tests.support.hostile import flood
+from tests.support.scenarios import S1_N3
+from tests.support.swarm import SwarmRun
 
 pytestmark = pytest.mark.slow
 
-SCENARIO_PATH = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / "s1_n3.toml"
 ACCEPTED = dialect.MAV_RESULT_ACCEPTED
 SPEEDUP = 3.0  # wall-clock latency counts SPEEDUP times in vehicle time: keep margin
 PREFLIGHT_DEADLINE_S = 40.0
@@ -34,13 +36,8 @@ RUN_DEADLINE_S = 300.0 / SPEEDUP + 30.0
 ALL = {1, 2, 3}
 
 
-@pytest.fixture(scope="module")
-def scenario() -> Scenario:
-    return load_scenario(SCENARIO_PATH)
-
-
 def swarm_run(tmp_path: Path, name: str, scenario: Scenario, **options: Any) -> SwarmRun:
-    return SwarmRun(tmp_path, name, scenario, SCENARIO_PATH, SPEEDUP, **options)
+    return SwarmRun(tmp_path, name, scenario, S1_N3, SPEEDUP, **options)
 
 
 def assert_arrived_safely(run: SwarmRun, ids: set[int]) -> None:
@@ -51,8 +48,8 @@ def assert_arrived_safely(run: SwarmRun, ids: set[int]) -> None:
     assert w.min_clearance_m >= 0.0  # edge to edge: no body touched an obstacle
 
 
-def test_three_agents_fly_s1_n3_to_arrival_then_abort(tmp_path: Path, scenario: Scenario) -> None:
-    with swarm_run(tmp_path, "e2e_clean", scenario, agent_args=("--abort-action", "land")) as run:
+def test_three_agents_fly_s1_n3_to_arrival_then_abort(tmp_path: Path, s1_n3: Scenario) -> None:
+    with swarm_run(tmp_path, "e2e_clean", s1_n3, agent_args=("--abort-action", "land")) as run:
         run.until(lambda: run.all_status("guiding"), PREFLIGHT_DEADLINE_S, "preflight")
         run.until(lambda: run.all_status("arrived"), RUN_DEADLINE_S, "arrival")
         for _ in range(10):
@@ -85,8 +82,8 @@ def test_three_agents_fly_s1_n3_to_arrival_then_abort(tmp_path: Path, scenario: 
         run.until(lambda: run.all_status("stopped"), 5.0, "stopped states")
 
 
-def test_agent_flies_on_and_drops_a_killed_peer(tmp_path: Path, scenario: Scenario) -> None:
-    with swarm_run(tmp_path, "e2e_kill", scenario) as run:
+def test_agent_flies_on_and_drops_a_killed_peer(tmp_path: Path, s1_n3: Scenario) -> None:
+    with swarm_run(tmp_path, "e2e_kill", s1_n3) as run:
         run.until(lambda: run.all_status("guiding"), PREFLIGHT_DEADLINE_S, "preflight")
         start = {k: s.time_boot_ms for k, s in run.watch.states.items()}
         run.until(
@@ -110,8 +107,8 @@ def test_agent_flies_on_and_drops_a_killed_peer(tmp_path: Path, scenario: Scenar
         assert_arrived_safely(run, survivors)
 
 
-def test_garbage_flood_leaves_the_swarm_flying(tmp_path: Path, scenario: Scenario) -> None:
-    with swarm_run(tmp_path, "e2e_flood", scenario) as run:
+def test_garbage_flood_leaves_the_swarm_flying(tmp_path: Path, s1_n3: Scenario) -> None:
+    with swarm_run(tmp_path, "e2e_flood", s1_n3) as run:
         attacker = Bus(
             BusSettings(
                 listen=(f"tcp/127.0.0.1:{free_port()}",),
@@ -148,14 +145,14 @@ def test_garbage_flood_leaves_the_swarm_flying(tmp_path: Path, scenario: Scenari
 
 
 def test_lone_agent_mission_from_bus_failsafe_and_sigterm_hold(
-    tmp_path: Path, scenario: Scenario
+    tmp_path: Path, s1_n3: Scenario
 ) -> None:
     """One agent started without --mission waits for it on the bus; with no peers (the bus
     silent) it flies alone; telemetry stopping (the fleet paused by SIGSTOP) stops its
     commanding until telemetry returns; SIGTERM mid-flight exits cleanly, vehicle holding."""
-    alone = replace(scenario, swarm=replace(scenario.swarm, n=1))
+    alone = replace(s1_n3, swarm=replace(s1_n3.swarm, n=1))
     with swarm_run(tmp_path, "e2e_alone", alone, mission_file=False) as run:
-        mission = wire.encode_mission(MissionSpec.from_scenario(scenario).to_wire())
+        mission = wire.encode_mission(MissionSpec.from_scenario(s1_n3).to_wire())
         run.observer.put_raw(wire.mission_key(run.swarm), b"not a mission")
 
         def published_and_ready() -> bool:
@@ -170,7 +167,7 @@ def test_lone_agent_mission_from_bus_failsafe_and_sigterm_hold(
         assert run.all_status("ready") and run.watch.states[1].speed < 0.5
         # Another ground station sinks it 6 m below the mission altitude (as a take-off cut
         # short or baro drift would): once guiding, the altitude loop climbs it back.
-        altitude = scenario.geo.altitude_m
+        altitude = s1_n3.geo.altitude_m
         x, y, _ = run.watch.positions[1]
         low = frames.enu_to_geodetic(x, y, altitude - 6.0, run.origin)
         run.truth[1].send(position_hold_setpoint(1, 0, low))
@@ -212,11 +209,11 @@ def test_lone_agent_mission_from_bus_failsafe_and_sigterm_hold(
 
 
 def test_a_pilot_taking_the_vehicle_out_of_guided_is_never_fought(
-    tmp_path: Path, scenario: Scenario
+    tmp_path: Path, s1_n3: Scenario
 ) -> None:
     """Mid-flight another ground station switches the vehicle to LOITER: the agent says it is
     overridden, stops commanding (the vehicle holds where it was) and does not switch back."""
-    alone = replace(scenario, swarm=replace(scenario.swarm, n=1))
+    alone = replace(s1_n3, swarm=replace(s1_n3.swarm, n=1))
     with swarm_run(tmp_path, "e2e_override", alone) as run:
         run.until(lambda: run.all_status("guiding"), PREFLIGHT_DEADLINE_S, "preflight")
         run.pump_for(5.0)

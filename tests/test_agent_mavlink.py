@@ -11,18 +11,16 @@ from pathlib import Path
 import pytest
 
 from agent import frames
-from agent.mavlink_link import (
-    Autopilot,
-    FlightMode,
-    LinkError,
-    MavlinkLink,
-    Message,
-    custom_mode,
-    own_state,
-)
+from agent.mavlink.codec import Message
+from agent.mavlink.link import LinkError, MavlinkLink
+from agent.mavlink.messages import own_state
+from agent.mavlink.modes import Autopilot, FlightMode, custom_mode
 from sitl.process import FleetProcess
+from tests.support.fleet import placed_fleet_args
+from tests.support.scenarios import ORIGIN
 
-ORIGIN = frames.GeoPoint(40.8518, 14.2681, 0.0)
+pytestmark = pytest.mark.slow
+
 OFFSET = (30.0, 40.0)  # the vehicle's home, east/north of the mission origin
 SPEEDUP = 10.0
 
@@ -30,13 +28,7 @@ SPEEDUP = 10.0
 @contextlib.contextmanager
 def one_vehicle(tmp_path: Path, *extra: str) -> Iterator[MavlinkLink]:
     """A one-vehicle sitl-fleet process (EKF ready after 4 s) and a link to it."""
-    positions = tmp_path / "positions.txt"
-    positions.write_text(f"{OFFSET[0]},{OFFSET[1]}\n")
-    args = [
-        "--n", "1", "--base-port", "0", "--speedup", str(SPEEDUP), "--ready-after", "4",
-        "--home", f"{ORIGIN.lat_deg},{ORIGIN.lon_deg},{ORIGIN.alt_m}",
-        "--positions", str(positions), *extra,
-    ]  # fmt: skip
+    args = placed_fleet_args(tmp_path, ORIGIN, [OFFSET], SPEEDUP, "--ready-after", "4", *extra)
     with FleetProcess(args) as fleet:
         host, port = fleet.addresses[1]
         mav = MavlinkLink(f"udpout:{host}:{port}", target_system=1, source_system=1)

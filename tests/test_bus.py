@@ -5,14 +5,11 @@ from __future__ import annotations
 
 import logging
 import math
-import socket
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import replace
+from collections.abc import Iterator
 
 import pytest
 
-from agent import wire
 from agent.bus import (
     Bus,
     BusConfigError,
@@ -20,33 +17,13 @@ from agent.bus import (
     RateLimitedWarner,
     StateFilter,
     parse_endpoints,
+    wire,
     zenoh_config,
 )
+from gcs.launch import free_port
+from tests.support.bus import SWARM, exchange, state, wait_until
 
-SWARM = "bustest"
 DIAG = wire.DiagMessage(1, 0, 0, "guiding", 0.0, 0.0, "x", False, False, 0, (), (), 0)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def state(agent_id: int, seq: int, **changes: object) -> wire.StateMessage:
-    base = wire.StateMessage(
-        id=agent_id, seq=seq, time_boot_ms=1000 + seq, x=10.0 * agent_id, y=5.0, lat_deg=40.0,
-        lon_deg=14.0, alt_m=20.0, speed=5.0, heading=0.5, vx=4.4, vy=2.4, status="guiding",
-    )  # fmt: skip
-    return replace(base, **changes)  # type: ignore[arg-type]
-
-
-def wait_until(condition: Callable[[], bool], timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise TimeoutError("condition not met before the deadline")
-        time.sleep(0.01)
 
 
 class Clock:
@@ -77,23 +54,6 @@ def pair() -> Iterator[tuple[Bus, Bus]]:
         a.close()
 
 
-def exchange(sender: Bus, receiver: Bus, msg: wire.StateMessage) -> list[wire.StateMessage]:
-    """Publish until the receiver hears something (the link may still be coming up)."""
-    got: list[wire.StateMessage] = []
-
-    def heard() -> bool:
-        got.extend(s for s, _ in receiver.take_states())
-        return bool(got)
-
-    deadline = time.monotonic() + 10.0
-    while not heard():
-        assert time.monotonic() < deadline, "no state crossed the bus"
-        sender.publish_state(replace(msg, seq=msg.seq + len(got)))
-        msg = replace(msg, seq=msg.seq + 1)
-        time.sleep(0.02)
-    return got
-
-
 def test_config_from_flags_turns_multicast_off() -> None:
     settings = BusSettings(listen=("tcp/127.0.0.1:7447",), connect=("tcp/127.0.0.1:7448",))
     cfg = zenoh_config(settings)
@@ -109,6 +69,7 @@ def test_config_from_flags_turns_multicast_off() -> None:
     assert parse_endpoints(["tcp/a:1,tcp/b:2", "tcp/c:3"]) == ("tcp/a:1", "tcp/b:2", "tcp/c:3")
 
 
+@pytest.mark.slow
 def test_two_sessions_exchange_states_both_ways(pair: tuple[Bus, Bus]) -> None:
     a, b = pair
     got_b = exchange(a, b, state(1, 0))
@@ -120,6 +81,7 @@ def test_two_sessions_exchange_states_both_ways(pair: tuple[Bus, Bus]) -> None:
     assert a.rejected().get("spoofed_own_id", 0) == 0
 
 
+@pytest.mark.slow
 def test_hostile_payloads_are_rejected_and_counted(pair: tuple[Bus, Bus]) -> None:
     a, b = pair
     exchange(a, b, state(1, 0))  # link up
@@ -162,6 +124,7 @@ def test_hostile_payloads_are_rejected_and_counted(pair: tuple[Bus, Bus]) -> Non
     assert all(math.isfinite(s.x) for s in seen)
 
 
+@pytest.mark.slow
 def test_mission_and_commands_cross_the_bus(pair: tuple[Bus, Bus]) -> None:
     a, b = pair
     exchange(a, b, state(1, 0))
@@ -206,6 +169,7 @@ def test_warnings_are_rate_limited(caplog: pytest.LogCaptureFixture) -> None:
     assert "+999 more" in caplog.records[1].getMessage()
 
 
+@pytest.mark.slow
 def test_client_mode_through_a_listening_node() -> None:
     # No zenohd here: a listening peer stands in for the router a client connects to.
     port = free_port()
@@ -219,6 +183,7 @@ def test_client_mode_through_a_listening_node() -> None:
         assert exchange(client, hub, state(2, 0))[0].id == 2
 
 
+@pytest.mark.slow
 def test_client_mode_without_a_router_fails_fast() -> None:
     began = time.monotonic()
     with pytest.raises(BusConfigError, match="cannot open"):

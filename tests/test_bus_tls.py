@@ -19,13 +19,13 @@ import pytest
 from cryptography import x509
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID
-from test_bus import SWARM, exchange, state  # the plain bus tests' helpers
 
-from agent import wire
-from agent.bus import Bus, BusSettings
-from agent.testing import free_port
-from gcs.certs import make_swarm_certificates, member_publications, zenoh_tls_config
+from agent.bus import Bus, BusSettings, wire
+from agent.bus.access import member_publications
+from gcs.certs import make_swarm_certificates, zenoh_tls_config
 from gcs.cli import EXIT_BAD_INPUT, EXIT_OK, main
+from gcs.launch import free_port
+from tests.support.bus import SWARM, exchange, state
 
 WARMUP_SEQ_END = 600
 """`exchange` (deadline 10 s, a put every 20 ms) publishes seq numbers below this; windows start
@@ -99,6 +99,7 @@ def listener(swarm: dict[str, Path]) -> Iterator[tuple[Bus, int]]:
         yield bus, port
 
 
+@pytest.mark.slow
 def test_members_of_one_ca_exchange_states(
     swarm: dict[str, Path], listener: tuple[Bus, int]
 ) -> None:
@@ -108,6 +109,7 @@ def test_members_of_one_ca_exchange_states(
         assert exchange(a, b, state(1, 0))[0].id == 1
 
 
+@pytest.mark.slow
 def test_a_vehicle_certificate_cannot_speak_for_another_vehicle(
     swarm: dict[str, Path], listener: tuple[Bus, int]
 ) -> None:
@@ -126,6 +128,7 @@ def test_a_vehicle_certificate_cannot_speak_for_another_vehicle(
         assert a.rejected() == {}  # refused by Zenoh's ACL, never seen by the bus's filter
 
 
+@pytest.mark.slow
 def test_without_access_control_a_member_can_spoof(tmp_path: Path) -> None:
     # The same spoof as above with access_control=False gets through: the ACL is what stops it.
     open_swarm = make_swarm_certificates(
@@ -150,6 +153,7 @@ def test_without_access_control_a_member_can_spoof(tmp_path: Path) -> None:
             got.extend(m for m, _ in a.take_states())
 
 
+@pytest.mark.slow
 def test_only_the_gcs_certificate_commands_the_swarm(
     swarm: dict[str, Path], listener: tuple[Bus, int]
 ) -> None:
@@ -212,6 +216,7 @@ def test_access_control_grants_each_member_its_own_keys(tmp_path: Path) -> None:
     assert member_publications("GCS") == member_publications("agent-x") == ()
 
 
+@pytest.mark.slow
 def test_outsiders_cannot_join(
     tmp_path: Path, swarm: dict[str, Path], listener: tuple[Bus, int]
 ) -> None:
@@ -247,6 +252,7 @@ def test_outsiders_cannot_join(
         assert all(not list(o.session.info.peers_zid()) for o in outsiders)
 
 
+@pytest.mark.slow
 def test_plain_session_cannot_join_a_tls_listener(
     swarm: dict[str, Path], listener: tuple[Bus, int]
 ) -> None:
@@ -261,6 +267,7 @@ def test_plain_session_cannot_join_a_tls_listener(
         assert not list(plain.session.info.peers_zid())
 
 
+@pytest.mark.slow
 def test_name_verification_checks_the_dialled_address(tmp_path: Path) -> None:
     # Both members' certificates name only 10.0.0.1, yet the listener is dialled at 127.0.0.1:
     # the one that checks names refuses it, the same certificate without the check gets through.

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from gcs.scenario import load_scenario, shipped_scenarios
+from agent.scenario import load_scenario, shipped_scenarios
 from gcs.sim import simulate
 
 pytestmark = pytest.mark.slow

@@ -21,7 +21,7 @@ from gcs.figures import (
     visibility_series,
     write_figures,
 )
-from gcs.recorder import RunRecorder, load_run
+from gcs.record import RunRecorder, load_run
 from gcs.trace import MissionGeometry, SwarmFrame
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -163,6 +163,7 @@ def _assert_png(path: Path) -> None:
     assert data[:8] == PNG_MAGIC, path
 
 
+@pytest.mark.slow
 def test_write_figures_writes_every_png(tmp_path: Path) -> None:
     _write_run(tmp_path / "s1_n3-seed0.rrd")
     _write_run(tmp_path / "s1_n3-seed1.rrd", n_ticks=12)
@@ -214,12 +215,14 @@ def test_write_figures_writes_every_png(tmp_path: Path) -> None:
         _assert_png(p)
 
 
+@pytest.mark.slow
 def test_cli_entry(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     _write_run(tmp_path / "cli.rrd", n_ticks=3)
     assert main([str(tmp_path), "--uav", "2"]) == 0
     assert "cli_distances_uav2.png" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_write_figures_without_packing_or_summary(tmp_path: Path) -> None:
     _write_run(tmp_path / "only.rrd", n_ticks=3)
     names = {p.name for p in write_figures(tmp_path, tmp_path / "png")}
@@ -228,6 +231,7 @@ def test_write_figures_without_packing_or_summary(tmp_path: Path) -> None:
     assert all((tmp_path / "png" / n).is_file() for n in names)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n_vehicles", [1, 2])
 def test_tiny_swarms_still_draw(tmp_path: Path, n_vehicles: int) -> None:
     with RunRecorder(tmp_path / "tiny.rrd", recording_id="tiny") as rec:

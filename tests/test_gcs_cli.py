@@ -10,24 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs.cli import aggregate, main
-from gcs.recorder import load_run
+from gcs.cli import main
+from gcs.record import load_run
+from gcs.summary import aggregate
+from tests.support.scenarios import scenario_toml
 
-SHORT_SCENARIO = """
-name = "short"
-duration_s = 12.0
-target = [0.0, 400.0]
-arrival_radius_m = 20.0
-
-[swarm]
-n = 4
-start = [0.0, 0.0]
-start_radius_m = 40.0
-
-[[obstacles]]
-center = [0.0, 90.0]
-radius = 15.0
-"""
+SHORT_SCENARIO = scenario_toml(
+    "short", 12.0, (0.0, 400.0), 20.0, n=4, start=(0.0, 0.0), start_radius_m=40.0,
+    obstacles=[(0.0, 90.0, 15.0)],
+)  # fmt: skip
 
 REQUIRED_RUN_KEYS = {
     "scenario",
@@ -60,6 +51,7 @@ def scenario_file(tmp_path: Path) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_sim_writes_summary_and_recordings_that_agree(scenario_file: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
     assert main(["sim", str(scenario_file), "--seed", "3", "--runs", "2", "--out", str(out)]) == 0
@@ -86,6 +78,7 @@ def test_sim_writes_summary_and_recordings_that_agree(scenario_file: Path, tmp_p
     )
 
 
+@pytest.mark.slow
 def test_same_seed_gives_the_same_run(scenario_file: Path, tmp_path: Path) -> None:
     for name in ("a", "b"):
         assert main(["sim", str(scenario_file), "--no-record", "--out", str(tmp_path / name)]) == 0
@@ -94,6 +87,7 @@ def test_same_seed_gives_the_same_run(scenario_file: Path, tmp_path: Path) -> No
         assert runs[0][key] == runs[1][key]
 
 
+@pytest.mark.slow
 def test_figures_from_a_sim_directory(scenario_file: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
     assert main(["sim", str(scenario_file), "--out", str(out)]) == 0
@@ -105,6 +99,7 @@ def test_figures_from_a_sim_directory(scenario_file: Path, tmp_path: Path) -> No
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_parameter_override_reaches_the_run(scenario_file: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
     code = main(
@@ -114,6 +109,7 @@ def test_parameter_override_reaches_the_run(scenario_file: Path, tmp_path: Path)
     assert json.loads((out / "summary.json").read_text())["runs"][0]["solver"] == "osqp"
 
 
+@pytest.mark.slow
 def test_sitl_vehicle_option_reaches_the_run(scenario_file: Path, tmp_path: Path) -> None:
     """The same scenario and seed on the SITL's lagging vehicle flies differently, safely."""
     rows = {}
@@ -150,6 +146,7 @@ def test_bad_input_exits_2_with_a_message(
     assert message in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_malformed_scenario_file_is_refused_by_the_console_script(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text(SHORT_SCENARIO.replace("duration_s = 12.0", 'duration_s = "long"'))

@@ -26,7 +26,10 @@ import numpy as np
 import pytest
 import rerun_cli  # type: ignore[import-untyped]  # the rerun binary rerun-sdk ships
 
-from agent import frames, wire
+from agent import frames
+from agent.bus import wire
+from agent.mavlink.codec import MavCodec, SigningConfig, dialect
+from agent.scenario import initial_states, load_scenario
 from gcs.cli import (
     EXIT_ABORTED,
     EXIT_BAD_INPUT,
@@ -39,17 +42,15 @@ from gcs.cli import (
 from gcs.launch import free_port, udp_client_address
 from gcs.live import CONTACT_CHECK_MS, DiagLog, LiveRun, MavlinkWatch, packet_header
 from gcs.metrics import RunMetrics, obstacle_clearances
-from gcs.recorder import DIAG_SERIES, RunRecorder, load_run, verify_recording
-from gcs.scenario import initial_states, load_scenario
+from gcs.record import DIAG_SERIES, RunRecorder, load_run, verify_recording
 from gcs.sim import mission_geometry
-from sitl.mav import MavCodec, SigningConfig, dialect
 from sitl.process import FleetProcess
-from sitl.testing import UdpClient
+from tests.support.fleet import placed_fleet_args
+from tests.support.mavlink import UdpClient
+from tests.support.scenarios import ORIGIN, S1_N3, scenario_toml
 
-SCENARIO_PATH = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / "s1_n3.toml"
 HEADER = re.compile(r"^t=\s*(-?\d+\.\d)s\s+guiding (\d+)/(\d+)")
 """The first line of each status block in flight."""
-ORIGIN = frames.GeoPoint(40.8518, 14.2681, 0.0)
 
 
 # --- fast: the watch and the command line ------------------------------------------------------
@@ -195,7 +196,7 @@ def test_watch_decodes_only_what_it_reads_and_counts_the_rest_as_link_activity()
 def test_contact_checks_come_every_physics_step_of_vehicle_time_and_at_each_tick(
     tmp_path: Path,
 ) -> None:
-    scenario = load_scenario(SCENARIO_PATH)
+    scenario = load_scenario(S1_N3)
     watch = MavlinkWatch({}, ORIGIN, bus_watched=[1, 2, 3])
     checked: list[int] = []
     metrics = RunMetrics(aircraft_radius=scenario.params.aircraft_radius_m)
@@ -252,24 +253,24 @@ def test_bad_run_input_exits_2_with_a_message(
         return capsys.readouterr().err
 
     assert "cannot read" in refused(str(tmp_path / "missing.toml"))
-    assert "--speedup" in refused(str(SCENARIO_PATH), "--speedup", "0")
-    assert "n = 3" in refused(str(SCENARIO_PATH), "--attach", "udpout:127.0.0.1:5760")
-    assert "scheme" in refused(str(SCENARIO_PATH), "--connect", "http://127.0.0.1:9876/proxy")
+    assert "--speedup" in refused(str(S1_N3), "--speedup", "0")
+    assert "n = 3" in refused(str(S1_N3), "--attach", "udpout:127.0.0.1:5760")
+    assert "scheme" in refused(str(S1_N3), "--connect", "http://127.0.0.1:9876/proxy")
     big = tmp_path / "big.toml"
     big.write_text(
-        'name = "big"\nduration_s = 10.0\ntarget = [0.0, 3000.0]\narrival_radius_m = 20.0\n'
-        "[swarm]\nn = 251\nstart = [0.0, 0.0]\nstart_radius_m = 800.0\n"
+        scenario_toml("big", 10.0, (0.0, 3000.0), 20.0, n=251, start=(0, 0), start_radius_m=800)
     )
     assert f"at most {wire.MAX_AGENT_ID}" in refused(str(big))
     assert not (tmp_path / "summary.json").exists()
 
 
+@pytest.mark.slow
 def test_a_fleet_that_cannot_start_ends_the_run_as_failed(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     before = child_pids()
     # sitl-fleet itself refuses this speed-up: the GCS reports why and leaves nothing behind.
-    argv = ["run", str(SCENARIO_PATH), "--speedup", "2000", "--out", str(tmp_path)]
+    argv = ["run", str(S1_N3), "--speedup", "2000", "--out", str(tmp_path)]
     assert main(argv) == EXIT_START_FAILED
     assert child_pids() <= before
     summary = json.loads((tmp_path / "summary.json").read_text())["runs"][0]
@@ -352,11 +353,11 @@ def rerun_server(tmp_path: Path) -> Iterator[tuple[str, Path]]:
 def test_live_run_arrives_after_the_handshake_and_its_recording_agrees_with_its_summary(
     tmp_path: Path,
 ) -> None:
-    scenario = load_scenario(SCENARIO_PATH)
+    scenario = load_scenario(S1_N3)
     before = child_pids()
     out = tmp_path / "run"
     with rerun_server(tmp_path) as (url, viewer_copy):
-        argv = ["run", str(SCENARIO_PATH), "--seed", "1", "--speedup", "3", "--out", str(out),
+        argv = ["run", str(S1_N3), "--seed", "1", "--speedup", "3", "--out", str(out),
                 "--connect", url]  # fmt: skip
         code = main(argv)
     assert child_pids() <= before, "a child process was left running"
@@ -505,7 +506,7 @@ class LiveGcs:
 def test_a_stop_signal_mid_run_holds_every_vehicle_and_leaves_no_child(
     tmp_path: Path, sig: int, why: str
 ) -> None:
-    gcs = LiveGcs(SCENARIO_PATH, tmp_path)
+    gcs = LiveGcs(S1_N3, tmp_path)
     try:
         children = gcs.wait_flying(10.0)
         assert len(children) == 4  # the fleet and three agents
@@ -528,7 +529,7 @@ def test_a_stop_signal_mid_run_holds_every_vehicle_and_leaves_no_child(
 def test_a_frozen_then_killed_agent_is_warned_once_and_ends_the_run_as_lost_vehicle(
     tmp_path: Path,
 ) -> None:
-    gcs = LiveGcs(SCENARIO_PATH, tmp_path)
+    gcs = LiveGcs(S1_N3, tmp_path)
     try:
         children = gcs.wait_flying(10.0)
         (agent1,) = [pid for pid in children if re.search(r"agent\.cli --id 1 ", cmdline(pid))]
@@ -555,7 +556,7 @@ def test_a_frozen_then_killed_agent_is_warned_once_and_ends_the_run_as_lost_vehi
 def test_a_frozen_fleet_warns_every_lost_link_and_ends_the_run_as_lost_vehicle(
     tmp_path: Path,
 ) -> None:
-    gcs = LiveGcs(SCENARIO_PATH, tmp_path)
+    gcs = LiveGcs(S1_N3, tmp_path)
     try:
         children = gcs.wait_flying(5.0)
         (fleet,) = [pid for pid in children if "sitl.cli" in cmdline(pid)]
@@ -582,18 +583,14 @@ def test_attached_vehicles_fly_to_arrival_and_are_left_holding(tmp_path: Path) -
     # s1_n3 with the target short of the second obstacle: still one avoidance, half the flight.
     short = tmp_path / "s1_n3_short.toml"
     short.write_text(
-        SCENARIO_PATH.read_text().replace("target = [500.0, 900.0]", "target = [500.0, 430.0]")
+        S1_N3.read_text().replace("target = [500.0, 900.0]", "target = [500.0, 430.0]")
     )
     scenario = load_scenario(short)
     starts = initial_states(scenario, 1)[:, :2]
-    positions = tmp_path / "positions.txt"
-    positions.write_text("".join(f"{e},{n}\n" for e, n in starts))
-    lat, lon, alt = scenario.geo.origin
+    origin = frames.GeoPoint(*scenario.geo.origin)
     out = tmp_path / "run"
-    with FleetProcess(
-        ["--n", "3", "--base-port", "0", "--speedup", "3", "--ready-after", "2",
-         "--home", f"{lat},{lon},{alt}", "--positions", str(positions)]
-    ) as fleet:  # fmt: skip
+    args = placed_fleet_args(tmp_path, origin, starts, 3, "--ready-after", "2")
+    with FleetProcess(args) as fleet:
         connections = [f"udpout:{h}:{p}" for h, p in (fleet.addresses[k] for k in (1, 2, 3))]
         before = child_pids()
         code = main(["run", str(short), "--seed", "1", "--speedup", "3", "--out", str(out),
@@ -627,7 +624,7 @@ def test_attached_vehicles_fly_to_arrival_and_are_left_holding(tmp_path: Path) -
 def test_duration_reached_ends_the_run_as_timeout(tmp_path: Path) -> None:
     short = tmp_path / "short.toml"
     short.write_text(
-        SCENARIO_PATH.read_text().replace("duration_s = 300.0", "duration_s = 10.0", 1)
+        S1_N3.read_text().replace("duration_s = 300.0", "duration_s = 10.0", 1)
     )
     assert main(["run", str(short), "--speedup", "5", "--out", str(tmp_path)]) == EXIT_TIMEOUT
     summary = json.loads((tmp_path / "summary.json").read_text())["runs"][0]

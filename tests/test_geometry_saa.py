@@ -10,7 +10,7 @@ from collections import deque
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, given
 from hypothesis import strategies as st
 from matplotlib.path import Path
 from numpy.typing import NDArray
@@ -25,17 +25,15 @@ from agent.guidance.saa import (
     subswarms,
     swarm_topology,
 )
+from tests.support.strategies import FloatArray, points, property_settings
 
-FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-PROPERTY = settings(
-    derandomize=True, max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow]
-)
+PROPERTY = property_settings(max_examples=150, suppress_health_check=[HealthCheck.too_slow])
 NO_OBSTACLES = np.zeros((0, 3))
 
-coordinate = st.floats(-500.0, 500.0, allow_nan=False, allow_infinity=False)
-point = st.tuples(coordinate, coordinate).map(lambda p: np.array(p, dtype=np.float64))
+coordinate = st.floats(-500.0, 500.0, allow_nan=False)
+point = points(500.0)
 
 
 def brute_segment_distance(a: FloatArray, b: FloatArray, c: FloatArray, samples: int) -> float:

@@ -7,26 +7,14 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
-from numpy.typing import NDArray
 
-from sitl.model import (
-    HEADING,
-    SPEED,
-    STATE_WIDTH,
-    VehicleLimits,
-    X,
-    Y,
-    saturate_inputs,
-    step_fleet,
-    turn_rate_limit,
-    velocity_of,
-)
+from agent.vehicle import HEADING, SPEED, STATE_WIDTH, VehicleLimits, X, Y
+from sitl.model import saturate_inputs, step_fleet, turn_rate_limit, velocity_of
+from tests.support.strategies import FloatArray, property_settings
 
-FloatArray = NDArray[np.float64]
-
-PROPERTY = settings(derandomize=True, max_examples=100, deadline=None)
+PROPERTY = property_settings(max_examples=100)
 LIMITS = VehicleLimits()
 
 

@@ -24,19 +24,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
-from agent.guidance.mpc import (
-    MpcSolution,
-    OsqpBackend,
-    PredictionModel,
-    SolveStatus,
-    TrackingMpc,
-    output_postprocessing,
-)
+from agent.guidance.mpc import MpcSolution, PredictionModel, TrackingMpc, output_postprocessing
 from agent.guidance.params import ConfigError, GuidanceParams
+from agent.guidance.qp import OsqpBackend, SolveStatus
 from agent.guidance.sga import GuidanceDemand, reference_trajectory
 from agent.guidance.threats import Threat, threat_set
 from agent.guidance.tick import Mission, agent_tick
-from sitl.model import HEADING, SPEED, VehicleLimits, step_fleet
+from agent.vehicle import HEADING, SPEED, VehicleLimits
+from sitl.model import step_fleet
 
 FloatArray = NDArray[np.float64]
 

@@ -12,7 +12,7 @@ import pytest
 import rerun as rr
 
 from gcs.metrics import pairwise_distances
-from gcs.recorder import (
+from gcs.record import (
     DIAG_SERIES,
     MIN_DISTANCE_PATH,
     NEAREST_PATH,

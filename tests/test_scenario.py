@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent import scenario as scenario_module
 from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass
-from gcs import scenario as scenario_module
-from gcs.scenario import (
+from agent.scenario import (
     Scenario,
     SwarmSpec,
     default_config_path,
@@ -22,26 +22,17 @@ from gcs.scenario import (
     scenario_dir,
     shipped_scenarios,
 )
-from sitl.model import HEADING, SPEED, VehicleLimits, X, Y
+from agent.vehicle import HEADING, SPEED, VehicleLimits, X, Y
+from tests.support.scenarios import scenario_toml
 
 SHIPPED = shipped_scenarios()
 SEEDS = range(10)
 
-BASE = """\
-name = "t"
-duration_s = 100.0
-target = [500.0, 900.0]
-arrival_radius_m = 30.0
-
-[swarm]
-n = 3
-start = [500.0, 100.0]
-start_radius_m = 30.0
-
-[[obstacles]]
-center = [500.0, 500.0]
-radius = 50.0
-"""
+BASE = scenario_toml(
+    "t", 100.0, (500.0, 900.0), 30.0, n=3, start=(500.0, 100.0), start_radius_m=30.0,
+    obstacles=[(500.0, 500.0, 50.0)],
+)  # fmt: skip
+"""Edited by text in the cases below: every number is written as a float."""
 
 
 def write(tmp_path: Path, text: str, name: str = "case.toml") -> Path:
@@ -210,7 +201,17 @@ BAD: list[tuple[str, tuple[str, str] | str, str]] = [
     # VehicleLimits words its own message; the key is named without quotes.
     ("vehicle range", "[vehicle]\naccel_min_mps2 = 1.0\n", "need accel_min_mps2 < 0"),
     ("solver name", "[params]\nsolver = 'gurobi'\n", "solver"),
+    ("unknown agent key", "[agent]\nargv = []\n", "argv"),
+    ("agent args not an array", "[agent]\nargs = '--stream-rate 10'\n", "args"),
+    ("agent arg not a string", "[agent]\nargs = ['--stream-rate', 10]\n", "args"),
+    ("agent not a table", "agent = 1\n", "agent"),
 ]
+# Extra agent arguments that would break the launcher's wiring of each agent.
+for _arg in ("--id", "--mavlink=tcp:1.2.3.4:5760", "--swarm", "--zenoh-connect", "--zenoh-mode",
+             "--zenoh-listen=tcp/0.0.0.0:1", "--zenoh-config", "--zen", "--mav", "--target-system",
+             "--mission", "-h", "--help", "--he", "--", ""):  # fmt: skip
+    BAD.append((f"agent arg {_arg!r}", f"[agent]\nargs = ['--stream-rate', '10', '{_arg}']\n",
+                "args"))  # fmt: skip
 
 
 @pytest.mark.parametrize(("edit", "key"), [(e, k) for _, e, k in BAD], ids=[b[0] for b in BAD])
@@ -251,3 +252,47 @@ def test_a_bad_defaults_file_is_blamed(tmp_path: Path) -> None:
         load_scenario(scenario_path, defaults)
     defaults = write(tmp_path, "[params]\nk_target = 1.0\n", "my_defaults.toml")
     assert load_scenario(scenario_path, defaults).params.k_target == 1.0
+
+
+def test_agent_table_args_reach_every_agents_command_line(tmp_path: Path) -> None:
+    from gcs.cli import with_agent_args
+    from gcs.launch import SwarmLauncher
+
+    text = BASE + "[agent]\nargs = ['--abort-action', 'land', '--stream-rate=10']\n"
+    scenario = load_scenario(write(tmp_path, text))
+    assert scenario.agent.args == ("--abort-action", "land", "--stream-rate=10")
+    assert load_scenario(write(tmp_path, BASE)).agent.args == ()  # optional
+    # The command line's --agent-arg values come after the scenario's, refused alike.
+    scenario = with_agent_args(scenario, ["--velocity-lag", "0.5", "--abort-action", "rtl"])
+    with pytest.raises(ConfigError, match="--agent-arg='--zenoh-listen=x' is refused"):
+        with_agent_args(scenario, ["--zenoh-listen=x"])
+    attach = ("tcp:127.0.0.1:5760", "tcp:127.0.0.1:5770", "tcp:127.0.0.1:5780")
+    launcher = SwarmLauncher(
+        tmp_path, "sw", scenario, 1.0, 0, agent_args=("--abort-action", "hold"), attach=attach
+    )
+    argv = launcher.agent_command(2, target_system=7)
+    tail = ["--abort-action", "hold", "--abort-action", "land", "--stream-rate=10",
+            "--velocity-lag", "0.5", "--abort-action", "rtl"]  # fmt: skip
+    assert argv[-len(tail) :] == tail  # after every fixed argument: the last one wins
+    fixed = argv[: -len(tail)]
+    assert fixed[fixed.index("--id") + 1] == "2" and "tcp:127.0.0.1:5770" in fixed
+    assert fixed[fixed.index("--target-system") + 1] == "7" and "--zenoh-connect" in fixed
+    from agent.cli import build_parser
+
+    parsed = build_parser().parse_args(argv[3:])  # what agent 2 runs with
+    assert parsed.abort_action == "rtl" and parsed.velocity_lag == 0.5 and parsed.id == 2
+    assert parsed.stream_rate == 10.0
+
+
+def test_swarm_gcs_run_refuses_a_wiring_agent_arg(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from gcs.cli import main
+
+    path = write(tmp_path, BASE)
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--agent-arg=--id"]) == 2
+    assert "--agent-arg='--id' is refused: the launcher sets --id itself" in capsys.readouterr().err
+    bad = write(tmp_path, BASE + "[agent]\nargs = ['--swarm', 'x']\n", "bad.toml")
+    assert main(["run", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.toml [agent]" in err and "'args' [0] = '--swarm' is refused" in err

@@ -9,9 +9,8 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, given
 from hypothesis import strategies as st
-from numpy.typing import NDArray
 
 from agent.guidance.geometry import wrap_angle
 from agent.guidance.params import GuidanceParams
@@ -22,18 +21,16 @@ from agent.guidance.sga import (
     neighbour_field,
     reference_trajectory,
 )
+from tests.support.strategies import FloatArray, angles, points, property_settings
 
-FloatArray = NDArray[np.float64]
-
-PROPERTY = settings(derandomize=True, max_examples=200, deadline=None)
+PROPERTY = property_settings(max_examples=200)
 PARAMS = GuidanceParams()
 D_BAR = PARAMS.desired_distance_m
 ORIGIN = np.zeros(2)
 FAR_EAST = np.array([10_000.0, 0.0])
 
-coordinate = st.floats(-300.0, 300.0, allow_nan=False)
-point = st.tuples(coordinate, coordinate).map(lambda p: np.array(p, dtype=np.float64))
-angle = st.floats(-math.pi, math.pi, allow_nan=False)
+point = points(300.0)
+angle = angles
 
 
 def polar(distance: float, bearing: float) -> FloatArray:

@@ -1,4 +1,5 @@
-"""The simulator's communication model: range, latency and loss decide what each agent knows."""
+"""The simulator's communication model: range, latency and loss decide what reaches each agent's
+own peer table, which then ages what it heard exactly as on board."""
 
 from __future__ import annotations
 
@@ -8,51 +9,52 @@ import math
 import numpy as np
 import pytest
 
-from gcs.scenario import Scenario, SimOptions, SwarmSpec
-from gcs.sim import PEER_TIMEOUT_S, Knowledge, simulate
+from agent.bus.wire import StateMessage
+from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerTable
+from agent.scenario import Scenario, SimOptions, SwarmSpec
+from gcs.sim import Measured, SimBus, _broadcast, simulate
 
 
-def fleet(xs: list[float]) -> np.ndarray:
-    return np.array([[x, 0.0, 5.0, 0.0] for x in xs])
+def broadcast(tick: int, xs: list[float]) -> list[StateMessage]:
+    return _broadcast(tick, 0.2 * tick, [Measured(x, 0.0, 5.0, 0.0, 5.0, 0.0) for x in xs])
+
+
+def delivered(bus: SimBus, tick: int, xs: list[float]) -> list[tuple[int, int, float]]:
+    """(receiver row, sender id, sender x) of what arrives at this tick."""
+    return sorted((r, m.id, m.x) for r, m in bus.deliver(broadcast(tick, xs)))
 
 
 def test_range_limits_who_is_heard() -> None:
-    knowledge = Knowledge(
-        3, comm_range_m=100.0, delay_ticks=0, loss_probability=0.0, rng=np.random.default_rng(0)
-    )
-    states = fleet([0.0, 80.0, 300.0])
-    knowledge.deliver(0.0, states)
-    rows, known = knowledge.view(0, 0.0, states)
-    assert rows.tolist() == [0, 1]  # itself first, then the one in range
-    assert np.array_equal(known, states[[0, 1]])
-    assert knowledge.view(2, 0.0, states)[0].tolist() == [2]  # out of everyone's range
+    bus = SimBus(3, comm_range_m=100.0, delay_ticks=0, loss_probability=0.0,
+                 rng=np.random.default_rng(0))  # fmt: skip
+    # 1 and 2 hear each other (80 m); 3 is out of everyone's range; nobody hears itself.
+    assert delivered(bus, 0, [0.0, 80.0, 300.0]) == [(0, 2, 80.0), (1, 1, 0.0)]
 
 
 def test_latency_delivers_old_states() -> None:
-    knowledge = Knowledge(
-        2, math.inf, delay_ticks=2, loss_probability=0.0, rng=np.random.default_rng(0)
-    )
-    history = [fleet([0.0, 50.0 + k]) for k in range(4)]
-    for k, states in enumerate(history):
-        knowledge.deliver(0.2 * k, states)
-    _, known = knowledge.view(0, 0.6, history[-1])
-    assert known[1, 0] == pytest.approx(history[1][1, 0])  # two ticks old
-    assert known[0, 0] == history[-1][0, 0]  # its own state is always current
+    bus = SimBus(2, math.inf, delay_ticks=2, loss_probability=0.0, rng=np.random.default_rng(0))
+    assert delivered(bus, 0, [0.0, 50.0]) == []
+    assert delivered(bus, 1, [0.0, 51.0]) == []
+    assert delivered(bus, 2, [0.0, 52.0]) == [(0, 2, 50.0), (1, 1, 0.0)]  # two ticks old
+    assert delivered(bus, 3, [0.0, 53.0]) == [(0, 2, 51.0), (1, 1, 0.0)]
 
 
-def test_lost_messages_age_out() -> None:
-    knowledge = Knowledge(
-        2, math.inf, delay_ticks=0, loss_probability=1.0, rng=np.random.default_rng(0)
-    )
-    states = fleet([0.0, 50.0])
-    knowledge.deliver(0.0, states)
-    assert knowledge.view(0, 0.0, states)[0].tolist() == [0]
-    heard = Knowledge(2, math.inf, 0, 0.0, np.random.default_rng(0))
-    heard.deliver(0.0, states)
-    assert heard.view(0, PEER_TIMEOUT_S, states)[0].tolist() == [0, 1]
-    assert heard.view(0, PEER_TIMEOUT_S + 0.01, states)[0].tolist() == [0]
+def test_lost_messages_leave_the_peer_predicted_then_forgotten() -> None:
+    table = PeerTable(1, PEER_STALE_S, PEER_DROP_S)
+    lossless = SimBus(2, math.inf, 0, 0.0, np.random.default_rng(0))
+    for receiver, state in lossless.deliver(broadcast(0, [0.0, 50.0])):
+        if receiver == 0:
+            table.update(state, 0.0)
+    lost = SimBus(2, math.inf, 0, 1.0, np.random.default_rng(0))
+    assert delivered(lost, 1, [0.0, 51.0]) == []  # nothing more arrives
+    view = table.view(PEER_STALE_S)
+    assert view.ids.tolist() == [2] and not view.stale[0]
+    assert view.positions[0, 0] == pytest.approx(50.0 + 5.0 * PEER_STALE_S)  # extrapolated
+    assert table.view(PEER_STALE_S + 0.01).stale.tolist() == [True]
+    assert table.view(PEER_DROP_S + 0.01).ids.tolist() == []
 
 
+@pytest.mark.slow
 def test_imperfect_links_still_fly_and_change_the_run() -> None:
     base = Scenario(
         name="links",

@@ -5,19 +5,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from agent.guidance.params import ConfigError
-from gcs.scenario import SimOptions, load_scenario, on_sitl_vehicle
+from agent.scenario import SimOptions, load_scenario, on_sitl_vehicle
+from agent.vehicle import VehicleLimits
 from gcs.sim import simulate
 from sitl.dynamics import Gains
-from sitl.model import VehicleLimits
 from sitl.plant import SetpointFleet
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.support.scenarios import S1_N3
 
 
 def test_setpoint_fleet_follows_its_setpoints_after_the_delay() -> None:
@@ -58,7 +56,7 @@ def test_sim_options_refuse_a_bad_vehicle_or_delay() -> None:
 def test_lagging_vehicle_flies_s1_n3_safely_with_the_lag_in_the_mpc() -> None:
     """Seed 2 of s1_n3 on the SITL's vehicle with 0.2 s of actuation delay (a live run at 5x):
     the MPC that models the velocity lag keeps every vehicle out of the obstacles."""
-    scenario = load_scenario(ROOT / "configs/scenarios/s1_n3.toml")
+    scenario = load_scenario(S1_N3)
     scenario = replace(
         scenario,
         params=replace(scenario.params, velocity_lag_s=Gains().tau_speed_s),
@@ -75,7 +73,7 @@ def test_predicting_over_the_actuation_delay_keeps_a_slow_link_out_of_the_obstac
     """Seed 1 of s1_n3 with 0.4 s from measurement to setpoint (two periods: a slow radio
     link): guidance on the measured state touches an obstacle; guidance that starts from the
     state predicted over the delay (actuation_delay_s) clears it by a margin."""
-    scenario = load_scenario(ROOT / "configs/scenarios/s1_n3.toml")
+    scenario = load_scenario(S1_N3)
     late = simulate(on_sitl_vehicle(scenario, Gains().tau_speed_s, 0.4), 1).summary
     assert late["collisions_obstacle"] > 0
     compensated = on_sitl_vehicle(scenario, Gains().tau_speed_s, 0.4, compensate_delay=True)

@@ -9,8 +9,8 @@ import pytest
 
 from agent import frames
 from sitl import cli
+from sitl.autopilot import Px4Vehicle
 from sitl.fleet import FleetConfig, FleetCore
-from sitl.vehicle import Px4Vehicle
 
 
 def _config(*args: str) -> FleetConfig:

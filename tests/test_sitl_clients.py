@@ -19,9 +19,12 @@ from typing import Any
 
 import pytest
 
-from sitl.mav import dialect
+from agent.mavlink.codec import dialect
 from sitl.process import FleetProcess
-from sitl.testing import UdpClient
+from tests.support.fleet import fleet_args
+from tests.support.mavlink import UdpClient
+
+pytestmark = pytest.mark.slow
 
 GUIDED = 4
 
@@ -87,33 +90,34 @@ class MavProxy:
 
 @pytest.fixture
 def fleet() -> Iterator[FleetProcess]:
-    with FleetProcess(["--n", "2", "--base-port", "0", "--speedup", "2"]) as f:
+    with FleetProcess(fleet_args(2, 2)) as f:
         yield f
 
 
-@pytest.mark.slow
-def test_mavproxy_daemon_sees_vehicle_mode_position_params(
-    fleet: FleetProcess, tmp_path: Path
-) -> None:
+@contextlib.contextmanager
+def mavproxy(fleet: FleetProcess, k: int, workdir: Path, daemon: bool) -> Iterator[MavProxy]:
+    """MAVProxy on vehicle k, once it is online and has read the parameters; stopped after."""
     pytest.importorskip("MAVProxy", reason="MAVProxy (PyPI 'MAVProxy') is not installed")
-    mp = MavProxy(fleet.addresses[1][1], tmp_path, daemon=True)
+    mp = MavProxy(fleet.addresses[k][1], workdir, daemon=daemon)
     try:
-        mp.wait_line("online system 1")
-        mp.wait_line("Mode STABILIZE")
-        mp.wait_line("GPS lock")
+        mp.wait_line(f"online system {k}")
         mp.wait_line("Received 19 parameters")  # FTP refused at once, then PARAM_REQUEST_LIST
+        yield mp
         assert not any("fence breach" in line for line in mp.output)
     finally:
         mp.stop()
 
 
-@pytest.mark.slow
+def test_mavproxy_daemon_sees_vehicle_mode_position_params(
+    fleet: FleetProcess, tmp_path: Path
+) -> None:
+    with mavproxy(fleet, 1, tmp_path, daemon=True) as mp:
+        mp.wait_line("Mode STABILIZE")
+        mp.wait_line("GPS lock")
+
+
 def test_mavproxy_changes_mode_arms_and_takes_off(fleet: FleetProcess, tmp_path: Path) -> None:
-    pytest.importorskip("MAVProxy", reason="MAVProxy (PyPI 'MAVProxy') is not installed")
-    mp = MavProxy(fleet.addresses[2][1], tmp_path, daemon=False)
-    try:
-        mp.wait_line("online system 2")
-        mp.wait_line("Received 19 parameters")
+    with mavproxy(fleet, 2, tmp_path, daemon=False) as mp:
         mp.command("mode guided")
         mp.wait_line("Mode GUIDED")
         mp.command("arm throttle")
@@ -127,9 +131,6 @@ def test_mavproxy_changes_mode_arms_and_takes_off(fleet: FleetProcess, tmp_path:
             assert hb.custom_mode == GUIDED and hb.base_mode & dialect.MAV_MODE_FLAG_SAFETY_ARMED
         mp.command("status GLOBAL_POSITION_INT")
         mp.wait_line("relative_alt")
-        assert not any("fence breach" in line for line in mp.output)
-    finally:
-        mp.stop()
 
 
 async def _fly_with_mavsdk(port: int, watcher: UdpClient) -> None:
@@ -188,7 +189,6 @@ async def _fly_with_mavsdk(port: int, watcher: UdpClient) -> None:
         await first(telemetry.subscribe_armed(), lambda armed: not armed)
 
 
-@pytest.mark.slow
 def test_mavsdk_connects_arms_takes_off_and_flies_offboard(fleet: FleetProcess) -> None:
     pytest.importorskip("mavsdk", reason="MAVSDK-Python (PyPI 'mavsdk') is not installed")
     with UdpClient(fleet.addresses[1]) as watcher:

@@ -11,15 +11,18 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_sitl_vehicle import HOME, MASK_VEL_YAWRATE, Sim  # the in-process harness
 
-from agent.testing import SwarmRun
-from gcs.scenario import load_scenario
-from sitl.mav import dialect
+from agent.mavlink.codec import dialect
+from agent.mavlink.modes import Px4Mode, px4_custom_mode
+from agent.scenario import load_scenario
+from sitl.autopilot import Px4Vehicle
 from sitl.params import float_bits_as_int, int_as_float_bits
 from sitl.process import FleetProcess
-from sitl.testing import hostile_message
-from sitl.vehicle import Px4Mode, Px4Vehicle, px4_custom_mode
+from tests.support.fleet import fleet_args
+from tests.support.fleet_sim import HOME, MASK_VEL_YAWRATE, Sim
+from tests.support.hostile import hostile_message
+from tests.support.scenarios import S1_N3
+from tests.support.swarm import SwarmRun
 
 C = dialect
 ACCEPTED = C.MAV_RESULT_ACCEPTED
@@ -31,6 +34,15 @@ SUB_TAKEOFF, SUB_LOITER, SUB_RTL, SUB_LAND = 2, 3, 5, 6
 
 def px4_sim(**config: object) -> Sim:
     return Sim(autopilot="px4", **config)
+
+
+def px4_sim_with(**params: float) -> Sim:
+    """A PX4 vehicle with these parameters set over MAVLink, half a second on."""
+    sim = px4_sim()
+    for name, value in params.items():
+        sim.send(C.MAVLink_param_set_message(1, 1, name.encode(), value, 9))
+    sim.run(0.5)
+    return sim
 
 
 def vehicle(sim: Sim) -> Px4Vehicle:
@@ -208,9 +220,7 @@ def test_choosing_hold_during_the_failsafe_hold_or_disarming_also_cancels_it() -
 
 
 def test_without_a_failsafe_delay_the_action_is_at_once() -> None:
-    sim = px4_sim()
-    sim.send(C.MAVLink_param_set_message(1, 1, b"COM_FAIL_ACT_T", 0.0, 9))
-    sim.run(0.5)
+    sim = px4_sim_with(COM_FAIL_ACT_T=0.0)
     take_off(sim, 8.0)
     lose_offboard(sim)
     assert vehicle(sim).mode == Px4Mode.AUTO_RTL
@@ -280,10 +290,9 @@ def test_land_lands_and_disarms_after_com_disarm_land() -> None:
     assert vehicle(sim).mode == Px4Mode.AUTO_LOITER  # back in Hold, where it can arm again
 
 
+@pytest.mark.slow
 def test_rtl_returns_home_and_lands() -> None:
-    sim = px4_sim()
-    sim.send(C.MAVLink_param_set_message(1, 1, b"RTL_RETURN_ALT", 15.0, 9))
-    sim.run(0.5)
+    sim = px4_sim_with(RTL_RETURN_ALT=15.0)
     take_off(sim, 5.0)
     enter_offboard(sim)
     hover(sim, 4.0, vx=4.0, vy=3.0)
@@ -355,7 +364,6 @@ def test_hostile_messages_cause_no_fault_and_it_still_flies() -> None:
     assert sim.last("LOCAL_POSITION_NED").vx == pytest.approx(2.0, abs=0.05)
 
 
-SCENARIO_PATH = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / "s1_n3.toml"
 OFFBOARD = px4_custom_mode(MAIN_OFFBOARD)
 
 
@@ -365,9 +373,9 @@ def test_agent_flies_the_px4_personality_then_sigterm_leaves_it_holding(tmp_path
     through Hold, arming, AUTO.TAKEOFF and OFFBOARD to guiding, flight towards the target on its
     setpoint stream, and SIGTERM leaving the vehicle in AUTO.LOITER where it stopped."""
     speedup = 3.0
-    scenario = load_scenario(SCENARIO_PATH)
+    scenario = load_scenario(S1_N3)
     alone = replace(scenario, swarm=replace(scenario.swarm, n=1))
-    with SwarmRun(tmp_path, "px4_e2e", alone, SCENARIO_PATH, speedup,
+    with SwarmRun(tmp_path, "px4_e2e", alone, S1_N3, speedup,
                   fleet_args=("--autopilot", "px4")) as run:  # fmt: skip
         truth = run.truth[1]
 
@@ -450,7 +458,7 @@ def test_mavsdk_flies_the_px4_personality_offboard() -> None:
     """MAVSDK, PX4's own SDK, reads the PX4 modes and flies takeoff, offboard velocity, Hold
     and land with its PX4 code paths."""
     pytest.importorskip("mavsdk", reason="MAVSDK-Python (PyPI 'mavsdk') is not installed")
-    args = ["--n", "1", "--base-port", "0", "--speedup", "2", "--autopilot", "px4"]
+    args = fleet_args(1, 2, "--autopilot", "px4")
     with FleetProcess(args) as fleet:
         port = fleet.addresses[1][1]
         modes = asyncio.run(asyncio.wait_for(_fly_px4_with_mavsdk(port), 60.0))

@@ -19,9 +19,13 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from sitl.mav import Message, SigningConfig, dialect, passphrase_key
+from agent.mavlink.codec import Message, SigningConfig, dialect, passphrase_key
 from sitl.process import FleetProcess
-from sitl.testing import UdpClient, hostile_message
+from tests.support.fleet import fleet_args
+from tests.support.hostile import hostile_message
+from tests.support.mavlink import UdpClient
+
+pytestmark = pytest.mark.slow
 
 GUIDED = 4
 ACCEPTED = dialect.MAV_RESULT_ACCEPTED
@@ -30,7 +34,7 @@ FAILED = dialect.MAV_RESULT_FAILED
 
 @pytest.fixture
 def fleet3() -> Iterator[FleetProcess]:
-    with FleetProcess(["--n", "3", "--base-port", "0", "--speedup", "4"]) as fleet:
+    with FleetProcess(fleet_args(3, 4)) as fleet:
         yield fleet
 
 
@@ -44,7 +48,6 @@ def _fly_to(client: UdpClient, sysid: int, alt: float, timeout_s: float = 20.0) 
     )
 
 
-@pytest.mark.slow
 def test_heartbeat_and_telemetry_from_every_vehicle(fleet3: FleetProcess) -> None:
     wanted = {
         "HEARTBEAT", "SYS_STATUS", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED",
@@ -75,7 +78,7 @@ def test_heartbeat_and_telemetry_from_every_vehicle(fleet3: FleetProcess) -> Non
 def test_out_address_gets_the_whole_fleet() -> None:
     with UdpClient(("127.0.0.1", 9)) as gcs:  # a GCS listening on its own port, like 14550
         out = ["--out", f"udp:127.0.0.1:{gcs.port}"]
-        with FleetProcess(["--n", "3", "--base-port", "0", *out]) as fleet:
+        with FleetProcess(fleet_args(3, None, *out)) as fleet:
             systems: set[int] = set()
 
             def heartbeats(m: Message) -> bool | None:
@@ -148,7 +151,6 @@ def test_bad_arguments_exit_with_a_message(args: list[str], message: str) -> Non
     assert proc.returncode == 2 and message in proc.stderr
 
 
-@pytest.mark.slow
 def test_velocity_and_yaw_rate_setpoints_then_stop_after_3_s(fleet3: FleetProcess) -> None:
     with UdpClient(fleet3.addresses[1]) as client:
         client.hello()
@@ -184,7 +186,7 @@ def test_velocity_and_yaw_rate_setpoints_then_stop_after_3_s(fleet3: FleetProces
 
 def test_ready_after_refuses_then_accepts() -> None:
     with (
-        FleetProcess(["--n", "1", "--base-port", "0", "--ready-after", "3", "--speedup", "4"]) as f,
+        FleetProcess(fleet_args(1, 4, "--ready-after", "3")) as f,
         UdpClient(f.addresses[1]) as client,
     ):
         client.hello()
@@ -222,9 +224,8 @@ def test_parameter_protocol_over_udp(fleet3: FleetProcess) -> None:
         assert value.param_value == 3.0
 
 
-@pytest.mark.slow
 def test_signing_accepts_signed_and_refuses_unsigned() -> None:
-    args = ["--n", "1", "--base-port", "0", "--signing-key", "meshswarm test key"]
+    args = fleet_args(1, None, "--signing-key", "meshswarm test key")
     key = passphrase_key("meshswarm test key")
     with FleetProcess(args) as fleet:
         with UdpClient(fleet.addresses[1]) as plain:
@@ -254,10 +255,9 @@ def test_two_clients_both_get_telemetry_and_their_own_acks(fleet3: FleetProcess)
         b.wait_type("PARAM_VALUE", 5.0, lambda m: m.param_id == "RTL_ALT")  # sets are broadcast
 
 
-@pytest.mark.slow
 def test_speedup_scales_simulated_time() -> None:
     with (
-        FleetProcess(["--n", "2", "--base-port", "0", "--speedup", "5"]) as fleet,
+        FleetProcess(fleet_args(2, 5)) as fleet,
         UdpClient(fleet.addresses[1]) as client,
     ):
         client.hello()
@@ -292,10 +292,9 @@ def test_mavutil_sees_mode_names_and_arms(fleet3: FleetProcess) -> None:
         conn.close()
 
 
-@pytest.mark.slow
 def test_fuzz_then_still_flies() -> None:
     rng = np.random.default_rng(20201)
-    with FleetProcess(["--n", "2", "--base-port", "0", "--speedup", "4"]) as fleet:
+    with FleetProcess(fleet_args(2, 4)) as fleet:
         with UdpClient(fleet.addresses[1]) as client:
             client.hello()
             client.wait_type("HEARTBEAT", 5.0)

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, given
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
@@ -22,20 +22,16 @@ from agent.guidance.threats import (
     predict_aircraft,
     threat_set,
 )
+from tests.support.strategies import FloatArray, angles, planar, points, property_settings
 
-FloatArray = NDArray[np.float64]
-
-PROPERTY = settings(derandomize=True, max_examples=200, deadline=None)
+PROPERTY = property_settings(max_examples=200)
 PARAMS = GuidanceParams()
 N_P = PARAMS.horizon_steps
 CIRCLE = np.linspace(0.0, 2.0 * np.pi, 721)[:-1]
 
-coordinate = st.floats(-200.0, 200.0, allow_nan=False)
-point = st.tuples(coordinate, coordinate).map(lambda p: np.array(p, dtype=np.float64))
-velocity = st.tuples(st.floats(-10.0, 10.0), st.floats(-10.0, 10.0)).map(
-    lambda p: np.array(p, dtype=np.float64)
-)
-angle = st.floats(-math.pi, math.pi, allow_nan=False)
+point = points(200.0)
+velocity = planar(-10.0, 10.0)
+angle = angles
 
 
 def moving_threat(centre: FloatArray, vel: FloatArray, radius: float) -> Threat:

@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from agent import wire
+from agent.bus import wire
 
 STATE = wire.StateMessage(
     id=3, seq=42, time_boot_ms=123_456, x=512.25, y=-80.5, lat_deg=40.85, lon_deg=14.27,

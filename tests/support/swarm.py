@@ -12,24 +12,23 @@ import contextlib
 import itertools
 import math
 import subprocess
-import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from agent import frames, wire
-from agent.bus import Bus, BusSettings
-from gcs.launch import GCS_SLOT, SwarmLauncher, free_port
+from agent import frames
+from agent.bus import Bus, BusSettings, wire
+from agent.mavlink.messages import position_fix
+from agent.scenario import Scenario
+from gcs.launch import GCS_SLOT, SwarmLauncher
 from gcs.metrics import obstacle_clearances
-from gcs.scenario import Scenario
 from sitl.process import FleetProcess
-from sitl.testing import UdpClient
+from tests.support.mavlink import UdpClient
 
-__all__ = ["SwarmRun", "Watch", "flood", "free_port", "read_rss_mb"]
+__all__ = ["OBSERVER_ID", "SwarmRun", "Watch", "read_rss_mb"]
 
 OBSERVER_ID = 255  # outside the agents' ids 1..250, as the GCS's own session
 """Bus id of the watching session (no agent uses it)."""
@@ -49,7 +48,6 @@ class Watch:
     diags: dict[int, wire.DiagMessage] = field(default_factory=dict)
     tick_ms: list[float] = field(default_factory=list)
     """tick_ms of every diag published while guiding."""
-    lock: threading.Lock = field(default_factory=threading.Lock)
 
 
 class SwarmRun:
@@ -122,10 +120,7 @@ class SwarmRun:
                 3.0,
             )
         )
-        sub = self.observer.session.declare_subscriber(
-            f"meshswarm/{self.swarm}/uav/*/diag", self._on_diag
-        )
-        self._stack.callback(sub.undeclare)
+        self.diag_feed = self.observer.subscribe_diags(4096)
         self.truth = {
             k: self._stack.enter_context(UdpClient(self.fleet.addresses[k]))
             for k in range(1, self.n + 1)
@@ -148,27 +143,21 @@ class SwarmRun:
     def log(self, k: int) -> str:
         return self.launcher.log(k)
 
-    def _on_diag(self, sample: Any) -> None:
-        try:
-            diag = wire.decode_diag(sample.payload.to_bytes())
-        except wire.WireError:
-            return
-        with self.watch.lock:
-            self.watch.diags[diag.id] = diag
-            if diag.status == "guiding":
-                self.watch.tick_ms.append(diag.tick_ms)
-
     def pump(self, timeout_s: float = 0.02) -> None:
         """Read truth and bus once; update separation and clearance."""
         w = self.watch
         for k, client in self.truth.items():
             for msg in client.poll(timeout_s / self.n):
-                if msg.get_type() == "GLOBAL_POSITION_INT":
-                    point = frames.GeoPoint(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
-                    w.positions[k] = frames.geodetic_to_enu(point, self.origin)
+                fix = position_fix(msg) if msg.get_type() == "GLOBAL_POSITION_INT" else None
+                if fix is not None:
+                    w.positions[k] = frames.geodetic_to_enu(fix.point, self.origin)
         for state, _ in self.observer.take_states():
             w.status[state.id] = state.status
             w.states[state.id] = state
+        for diag in self.diag_feed.drain():
+            w.diags[diag.id] = diag
+            if diag.status == "guiding":
+                w.tick_ms.append(diag.tick_ms)
         if len(w.positions) < self.n:
             return
         ids = sorted(w.positions)
@@ -214,50 +203,6 @@ class SwarmRun:
     def centroid_distance(self, ids: set[int]) -> float:
         xy = np.array([self.watch.positions[k][:2] for k in sorted(ids)])
         return float(np.linalg.norm(xy.mean(axis=0) - self.scenario.target_array))
-
-
-def flood(
-    bus: Bus,
-    swarm: str,
-    victims: list[int],
-    stop: threading.Event,
-    captured: Callable[[], dict[int, wire.StateMessage]],
-    rng: np.random.Generator,
-    rate_hz: float = 500.0,
-) -> int:
-    """Publish hostile payloads on the victims' state keys until stopped: random bytes, NaN,
-    wrong types, kinds and versions, spoofed ids, replays of real states and forged far-ahead
-    sequence numbers, about `rate_hz` a second. Returns how many were sent."""
-    i = 0
-    version = f'"v":{wire.SCHEMA_VERSION}'
-    while not stop.is_set():
-        i += 1
-        k = victims[i % len(victims)]
-        real = captured().get(k)
-        choice = i % 8
-        payload: bytes
-        if real is None or choice == 0:
-            payload = rng.bytes(int(rng.integers(0, 300)))
-        elif choice == 1:
-            payload = wire.encode_state(real).replace(b'"x":', b'"x":NaN,"q":', 1)
-        elif choice == 2:
-            payload = f'{{{version},"kind":"state","id":"one"}}'.encode()
-        elif choice == 3:
-            payload = wire.encode_state(real).replace(version.encode(), b'"v":7')
-        elif choice == 4:  # a replay of a real, already delivered state
-            payload = wire.encode_state(real)
-        elif choice == 5:  # forged far-ahead sequence number and position
-            payload = wire.encode_state(replace(real, seq=real.seq + 10**6, x=0.0, y=0.0))
-        elif choice == 6:
-            payload = b"[" * 5000
-        else:
-            payload = wire.encode_diag(
-                wire.DiagMessage(k, i, 0, "guiding", 0.0, 0.0, "x", False, False, 0, (), (), 0)
-            )
-        bus.put_raw(wire.state_key(swarm, k), payload)
-        if i % 10 == 0:
-            time.sleep(10.0 / rate_hz)  # pacing only: the payloads are not timed
-    return i
 
 
 def read_rss_mb(pid: int) -> float:

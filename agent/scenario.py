@@ -6,6 +6,8 @@ key is checked by `agent.guidance.params.build_dataclass`, and the geometry is c
 whole (counts, radii, target and start clear of the obstacles), so a bad file is refused at load
 with a `ConfigError` naming the file and the key.
 
+An `[agent]` table (`args`) carries extra swarm-agent arguments for the agents of a live run.
+
 Metres, mission frame (ENU: x east, y north); headings in degrees counter-clockwise from east in
 the file, radians in code.
 """
@@ -25,6 +27,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.guidance.geometry import wrap_angle
 from agent.guidance.params import (
     MAX_ACTUATION_DELAY_S,
     ConfigError,
@@ -32,7 +35,7 @@ from agent.guidance.params import (
     build_dataclass,
     coerce_value,
 )
-from sitl.model import HEADING, SPEED, STATE_WIDTH, VehicleLimits, X, Y, wrap_angle
+from agent.vehicle import HEADING, SPEED, STATE_WIDTH, VehicleLimits, X, Y
 
 FloatArray = NDArray[np.float64]
 Point = tuple[float, float]
@@ -181,6 +184,46 @@ class GeoOptions:
         _check(self.altitude_m > 0.0, "altitude_m", "must be positive")
 
 
+AGENT_WIRING_FLAGS = (
+    "--id", "--mavlink", "--swarm", "--target-system", "--mission",
+    "--zenoh-mode", "--zenoh-connect", "--zenoh-listen", "--zenoh-config",
+)  # fmt: skip
+"""swarm-agent options the launcher sets itself (its wiring of each agent to its vehicle, the
+bus and the mission): refused in extra agent arguments."""
+
+
+def refused_agent_arg(arg: str) -> str | None:
+    """Why `arg` may not be an extra swarm-agent argument (a wiring flag or an abbreviation of
+    one, as argparse would take it; help, which exits the agent), or None if it may."""
+    if not arg.strip():
+        return "an argument must not be empty"
+    if arg == "-h" or (len(arg) > 2 and "--help".startswith(arg)):
+        return "help would exit the agent"
+    if arg == "--":
+        return "the agent takes no positional arguments"
+    name = arg.partition("=")[0]
+    if name.startswith("--") and len(name) > 2:
+        for flag in AGENT_WIRING_FLAGS:
+            if flag.startswith(name):
+                return f"the launcher sets {flag} itself"
+    return None
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    """What every agent of a live run is started with (the `[agent]` table)."""
+
+    args: tuple[str, ...] = ()
+    """Extra swarm-agent arguments for every agent, after the launcher's own, e.g.
+    ["--abort-action", "land", "--stream-rate", "10"]; the launcher's wiring flags
+    (AGENT_WIRING_FLAGS) are refused."""
+
+    def __post_init__(self) -> None:
+        for i, arg in enumerate(self.args):
+            why = refused_agent_arg(arg)
+            _check(why is None, "args", f"[{i}] = {arg!r} is refused: {why}")
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One mission: geometry, swarm, guidance parameters, vehicle limits and run options."""
@@ -205,6 +248,8 @@ class Scenario:
     """In-process simulator link options."""
     geo: GeoOptions = field(default_factory=GeoOptions)
     """Geodetic placement for live runs."""
+    agent: AgentOptions = field(default_factory=AgentOptions)
+    """Options of the swarm-agent processes of live runs."""
 
     def __post_init__(self) -> None:
         _check(bool(self.name), "name", "must not be empty")
@@ -317,7 +362,7 @@ def load_scenario(path: Path, defaults_path: Path | None = None) -> Scenario:
     doc = _read_toml(path)
     where = str(path)
     header = ("name", "duration_s", "target", "arrival_radius_m")
-    sections = ("swarm", "obstacles", "params", "vehicle", "sim", "geo")
+    sections = ("swarm", "obstacles", "params", "vehicle", "sim", "geo", "agent")
     _refuse_unknown(doc, {*header, *sections}, where)
     for key in (*header, "swarm"):
         if key not in doc:
@@ -345,6 +390,7 @@ def load_scenario(path: Path, defaults_path: Path | None = None) -> Scenario:
         del sim["comm_range_m"]
     values["sim"] = _build(SimOptions, sim, f"{where} [sim]")
     values["geo"] = _build(GeoOptions, _table(doc, "geo", where), f"{where} [geo]")
+    values["agent"] = _build(AgentOptions, _table(doc, "agent", where), f"{where} [agent]")
     try:
         return Scenario(**values)
     except ConfigError as err:
@@ -376,7 +422,7 @@ def on_sitl_vehicle(
 
 
 def initial_states(scenario: Scenario, seed: int) -> FloatArray:
-    """(n, 4) initial fleet states (x, y, V, psi), columns as in `sitl.model`.
+    """(n, 4) initial fleet states (x, y, V, psi), columns as in `agent.vehicle`.
 
     Random start positions are drawn uniformly in the start disc with `np.random.default_rng(seed)`
     and rejected while closer than `min_separation_m` to one already placed; explicit positions

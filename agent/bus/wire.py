@@ -349,8 +349,21 @@ def decode_state(payload: bytes | bytearray | memoryview) -> StateMessage:
     f = _Fields(
         _load(payload, "state"),
         {
-            "id", "seq", "t", "x", "y", "lat", "lon", "alt", "V", "psi", "vx", "vy", "status",
-            "mode", "armed",
+            "id",
+            "seq",
+            "t",
+            "x",
+            "y",
+            "lat",
+            "lon",
+            "alt",
+            "V",
+            "psi",
+            "vx",
+            "vy",
+            "status",
+            "mode",
+            "armed",
         },
     )
     speed = f.number("V", 0.0, MAX_SPEED_MPS)

@@ -1,21 +1,17 @@
-"""The agent's one pymavlink adapter: pure message<->state functions, and the socket shell.
+"""The agent's MAVLink connection to its autopilot: the socket shell around the pure converters.
 
-The dialect is picked explicitly (ardupilotmega, MAVLink 2) by importing its generated module;
 `mavutil` is used only for its transports (udp:, udpin:, udpout:, tcp:, serial), and its
-connection's codec is replaced by our own MAVLink 2 instance, so no module globals or the
-MAVLINK20 environment variable decide the protocol.
-
-The top half is pure: telemetry messages -> `PositionFix`/`OwnState` in the mission frame
-(through `agent.frames` only), commands -> messages, autopilot mode numbers. The bottom half,
-`MavlinkLink`, owns the connection: heartbeat wait, stream requests, commands checked against
-COMMAND_ACK with retries and deadlines, and setpoints. Every wait takes an `idle` callback that
-runs between polls, so the caller can publish, stream setpoints or cancel (by raising).
+connection's codec is replaced by our own MAVLink 2 instance of the dialect chosen in
+`agent.mavlink.codec`, so no module globals or the MAVLINK20 environment variable decide the
+protocol. `MavlinkLink` owns the connection: heartbeat wait, stream requests, commands checked
+against COMMAND_ACK with retries and deadlines, and setpoints. Every wait takes an `idle`
+callback that runs between polls, so the caller can publish, stream setpoints or cancel (by
+raising).
 """
 
 from __future__ import annotations
 
 import contextlib
-import enum
 import logging
 import math
 import select
@@ -23,261 +19,35 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any
 
 from pymavlink import mavutil
-from pymavlink.dialects.v20 import ardupilotmega as _dialect
 
-from agent import frames
-from agent.guidance.geometry import COURSE_MIN_SPEED_MPS
+from agent.mavlink.codec import Message, dialect
+from agent.mavlink.messages import (
+    ACCEPTED,
+    AGENT_COMPONENT_ID,
+    AUTOPILOT_COMPONENT_ID,
+    HOVER_PERIOD_MS,
+    IN_PROGRESS,
+    LEGACY_STREAMS,
+    OFFBOARD_PRESTREAM_MS,
+    RETRYABLE,
+    STATUS_STREAMED,
+    STREAMED,
+    PositionFix,
+    command_long,
+    companion_heartbeat,
+    position_fix,
+    position_hold_setpoint,
+    velocity_setpoint,
+)
+from agent.mavlink.modes import Autopilot, FlightMode, autopilot_of, custom_mode, set_mode_params
 
 log = logging.getLogger(__name__)
-
-dialect: Any = _dialect
-Message = Any
-"""A pymavlink message object (the generated classes are untyped)."""
-
-AGENT_COMPONENT_ID = int(dialect.MAV_COMP_ID_ONBOARD_COMPUTER)
-AUTOPILOT_COMPONENT_ID = 1
-
-# Velocity + yaw rate; position, acceleration and yaw ignored (ArduPilot and PX4 agree on it).
-VELOCITY_YAW_RATE_MASK = (
-    dialect.POSITION_TARGET_TYPEMASK_X_IGNORE
-    | dialect.POSITION_TARGET_TYPEMASK_Y_IGNORE
-    | dialect.POSITION_TARGET_TYPEMASK_Z_IGNORE
-    | dialect.POSITION_TARGET_TYPEMASK_AX_IGNORE
-    | dialect.POSITION_TARGET_TYPEMASK_AY_IGNORE
-    | dialect.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-    | dialect.POSITION_TARGET_TYPEMASK_YAW_IGNORE
-)
-# Position only (a hold at a point); velocity, acceleration, yaw and yaw rate ignored.
-POSITION_ONLY_MASK = (
-    dialect.POSITION_TARGET_TYPEMASK_VX_IGNORE
-    | dialect.POSITION_TARGET_TYPEMASK_VY_IGNORE
-    | dialect.POSITION_TARGET_TYPEMASK_VZ_IGNORE
-    | dialect.POSITION_TARGET_TYPEMASK_AX_IGNORE
-    | dialect.POSITION_TARGET_TYPEMASK_AY_IGNORE
-    | dialect.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-    | dialect.POSITION_TARGET_TYPEMASK_YAW_IGNORE
-    | dialect.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
-)
-
-ACCEPTED = int(dialect.MAV_RESULT_ACCEPTED)
-IN_PROGRESS = int(dialect.MAV_RESULT_IN_PROGRESS)
-# Results worth retrying: a not-yet-ready EKF answers FAILED or TEMPORARILY_REJECTED.
-RETRYABLE = frozenset(
-    {int(dialect.MAV_RESULT_TEMPORARILY_REJECTED), int(dialect.MAV_RESULT_FAILED)}
-)
-HOVER_PERIOD_MS = 100
-"""Vehicle time between the hover setpoints that keep PX4 in OFFBOARD while nothing else is
-flown (PX4 wants > 2 Hz and leaves OFFBOARD after COM_OF_LOSS_T, 1 s by default, without)."""
-OFFBOARD_PRESTREAM_MS = 1000
-"""Vehicle time setpoints stream before the switch to OFFBOARD (PX4's docs: over a second)."""
 
 
 class LinkError(RuntimeError):
     """The vehicle did not do what was asked before the deadline; the message says what."""
-
-
-class Autopilot(enum.Enum):
-    ARDUPILOT = "ardupilot"
-    PX4 = "px4"
-
-
-class FlightMode(enum.Enum):
-    """The modes the agent uses, by meaning; `custom_mode` maps them per autopilot."""
-
-    GUIDED = "guided"  # ArduPilot GUIDED / PX4 OFFBOARD
-    HOLD = "hold"  # ArduPilot LOITER / PX4 AUTO.LOITER ("Hold")
-    RTL = "rtl"
-    LAND = "land"
-
-
-_ARDUPILOT_MODES = {
-    FlightMode.GUIDED: 4,
-    FlightMode.HOLD: 5,
-    FlightMode.RTL: 6,
-    FlightMode.LAND: 9,
-}
-# PX4 custom_mode = main_mode << 16 | sub_mode << 24 (px4_custom_mode.h).
-_PX4_MAIN_AUTO, _PX4_MAIN_OFFBOARD = 4, 6
-_PX4_MODES = {
-    FlightMode.GUIDED: (_PX4_MAIN_OFFBOARD, 0),
-    FlightMode.HOLD: (_PX4_MAIN_AUTO, 3),
-    FlightMode.RTL: (_PX4_MAIN_AUTO, 5),
-    FlightMode.LAND: (_PX4_MAIN_AUTO, 6),
-}
-
-
-def autopilot_of(heartbeat: Message) -> Autopilot | None:
-    kind = int(heartbeat.autopilot)
-    if kind == dialect.MAV_AUTOPILOT_ARDUPILOTMEGA:
-        return Autopilot.ARDUPILOT
-    if kind == dialect.MAV_AUTOPILOT_PX4:
-        return Autopilot.PX4
-    return None
-
-
-def custom_mode(autopilot: Autopilot, mode: FlightMode) -> int:
-    """The HEARTBEAT custom_mode of a mode on an autopilot."""
-    if autopilot is Autopilot.ARDUPILOT:
-        return _ARDUPILOT_MODES[mode]
-    main, sub = _PX4_MODES[mode]
-    return (main << 16) | (sub << 24)
-
-
-# custom_mode -> name, per autopilot (built once: every published state names its mode).
-_MODE_NAMES: dict[Autopilot, dict[int, str]] = {
-    autopilot: {custom_mode(autopilot, m): m.value.upper() for m in FlightMode}
-    for autopilot in Autopilot
-}
-_MODE_NAMES[Autopilot.ARDUPILOT].update(mavutil.mode_mapping_bynumber(dialect.MAV_TYPE_QUADROTOR))
-
-
-def mode_label(autopilot: Autopilot | None, number: int) -> str:
-    """The name of a HEARTBEAT custom_mode: ArduPilot Copter's own names, PX4's by meaning
-    (GUIDED for OFFBOARD, HOLD, ...), else the number."""
-    names = _MODE_NAMES.get(autopilot) if autopilot is not None else None
-    return names.get(number, str(number)) if names is not None else str(number)
-
-
-def set_mode_params(autopilot: Autopilot, mode: FlightMode) -> tuple[float, ...]:
-    """MAV_CMD_DO_SET_MODE params: base mode flag, custom (main) mode, PX4 sub mode."""
-    flag = float(dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
-    if autopilot is Autopilot.ARDUPILOT:
-        return (flag, float(_ARDUPILOT_MODES[mode]), 0.0)
-    main, sub = _PX4_MODES[mode]
-    return (flag, float(main), float(sub))
-
-
-# --- telemetry -> state (pure) -----------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class PositionFix:
-    """One GLOBAL_POSITION_INT, decoded and checked."""
-
-    time_boot_ms: int
-    point: frames.GeoPoint
-    relative_alt_m: float
-    vel_ned: tuple[float, float, float]
-    heading_yaw: float | None
-    """Yaw (NED, rad) from the message's hdg field, None when unknown."""
-
-
-def position_fix(msg: Message) -> PositionFix | None:
-    """GLOBAL_POSITION_INT -> PositionFix; None for a message without a usable position
-    (ArduPilot sends zeros before its EKF has an origin)."""
-    if msg.lat == 0 and msg.lon == 0:
-        return None
-    try:
-        point = frames.GeoPoint(
-            frames.e7_to_deg(msg.lat), frames.e7_to_deg(msg.lon), msg.alt * 1e-3
-        )
-    except ValueError:
-        return None
-    hdg = int(msg.hdg)
-    yaw = None if hdg == 65535 else frames.wrap_pi(math.radians(hdg * 0.01))
-    return PositionFix(
-        time_boot_ms=int(msg.time_boot_ms),
-        point=point,
-        relative_alt_m=msg.relative_alt * 1e-3,
-        vel_ned=(msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01),
-        heading_yaw=yaw,
-    )
-
-
-@dataclass(frozen=True)
-class OwnState:
-    """The vehicle in the mission frame (ENU about the mission origin, psi CCW from east)."""
-
-    time_boot_ms: int
-    x: float
-    y: float
-    up: float
-    """Height above the mission origin."""
-    vx: float
-    vy: float
-    speed: float
-    heading: float
-    """psi: the course when moving, else the body yaw."""
-    point: frames.GeoPoint
-
-
-def own_state(fix: PositionFix, yaw: float | None, origin: frames.GeoPoint) -> OwnState:
-    """Mission-frame state of a fix; `yaw` (NED, rad, from ATTITUDE) stands in for the course
-    when hovering."""
-    x, y, up = frames.geodetic_to_enu(fix.point, origin)
-    vx, vy, _ = frames.ned_to_enu(*fix.vel_ned)
-    speed = math.hypot(vx, vy)
-    if speed >= COURSE_MIN_SPEED_MPS:
-        heading = math.atan2(vy, vx)
-    else:
-        body = yaw if yaw is not None else fix.heading_yaw
-        heading = frames.yaw_to_psi(body) if body is not None else math.pi / 2.0
-    return OwnState(fix.time_boot_ms, x, y, up, vx, vy, speed, frames.wrap_pi(heading), fix.point)
-
-
-# --- commands -> messages (pure) ---------------------------------------------------------------
-
-
-def velocity_setpoint(
-    target_system: int,
-    time_boot_ms: int,
-    v_east: float,
-    v_north: float,
-    psi_rate: float,
-    v_up: float = 0.0,
-) -> Message:
-    """SET_POSITION_TARGET_LOCAL_NED: mission-frame velocity and turn rate, converted to NED."""
-    vn, ve, vd = frames.enu_to_ned(v_east, v_north, v_up)
-    return dialect.MAVLink_set_position_target_local_ned_message(
-        time_boot_ms & 0xFFFFFFFF, target_system, AUTOPILOT_COMPONENT_ID,
-        dialect.MAV_FRAME_LOCAL_NED, VELOCITY_YAW_RATE_MASK,
-        0.0, 0.0, 0.0, vn, ve, vd, 0.0, 0.0, 0.0, 0.0, frames.psi_rate_to_yaw_rate(psi_rate),
-    )  # fmt: skip
-
-
-def position_hold_setpoint(
-    target_system: int, time_boot_ms: int, point: frames.GeoPoint
-) -> Message:
-    """SET_POSITION_TARGET_GLOBAL_INT at a point (AMSL): GUIDED holds it with no timeout."""
-    return dialect.MAVLink_set_position_target_global_int_message(
-        time_boot_ms & 0xFFFFFFFF, target_system, AUTOPILOT_COMPONENT_ID,
-        dialect.MAV_FRAME_GLOBAL_INT, POSITION_ONLY_MASK,
-        frames.deg_to_e7(point.lat_deg), frames.deg_to_e7(point.lon_deg), point.alt_m,
-        0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-    )  # fmt: skip
-
-
-def command_long(
-    target_system: int, command: int, params: Iterable[float], confirmation: int
-) -> Message:
-    p = [*params]
-    p += [0.0] * (7 - len(p))
-    return dialect.MAVLink_command_long_message(
-        target_system, AUTOPILOT_COMPONENT_ID, command, confirmation & 0xFF, *p
-    )
-
-
-def companion_heartbeat() -> Message:
-    return dialect.MAVLink_heartbeat_message(
-        dialect.MAV_TYPE_ONBOARD_CONTROLLER, dialect.MAV_AUTOPILOT_INVALID, 0, 0,
-        dialect.MAV_STATE_ACTIVE, 3,
-    )  # fmt: skip
-
-
-STREAMED = (
-    int(dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT),
-    int(dialect.MAVLINK_MSG_ID_ATTITUDE),
-)
-"""Messages the agent asks for at the guidance rate (>= 10 Hz)."""
-STATUS_STREAMED = (int(dialect.MAVLINK_MSG_ID_EXTENDED_SYS_STATE),)
-LEGACY_STREAMS = (
-    int(dialect.MAV_DATA_STREAM_POSITION),
-    int(dialect.MAV_DATA_STREAM_EXTRA1),
-    int(dialect.MAV_DATA_STREAM_EXTENDED_STATUS),
-)
 
 
 # --- the socket shell --------------------------------------------------------------------------

@@ -1,13 +1,12 @@
-"""Helpers for tests that fly a `sitl-fleet` process over real UDP sockets.
+"""A ground station for tests that fly a `sitl-fleet` process over real UDP sockets.
 
 `UdpClient` is a minimal MAVLink 2 ground station on a loopback socket that waits on conditions
-with deadlines. `FleetProcess` (the fleet as a child process, ended by its own pid) lives in
-`sitl.process`, where the ground station uses it; it is re-exported here for older callers.
+with deadlines. The fleet as a child process (`FleetProcess`) lives in `sitl.process`, where the
+ground station uses it too.
 """
 
 from __future__ import annotations
 
-import math
 import select
 import socket
 import time
@@ -15,12 +14,9 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from typing import TypeVar
 
-import numpy as np
+from agent.mavlink.codec import MavCodec, Message, SigningConfig, dialect
 
-from sitl.mav import MavCodec, Message, SigningConfig, dialect
-from sitl.process import FleetProcess
-
-__all__ = ["FleetProcess", "UdpClient", "hostile_message"]
+__all__ = ["UdpClient"]
 
 T = TypeVar("T")
 
@@ -118,51 +114,3 @@ class UdpClient:
         self.send(dialect.MAVLink_command_long_message(target, 1, command, 0, *p))
         ack = self.wait_type("COMMAND_ACK", timeout_s, lambda m: m.command == command)
         return int(ack.result)
-
-
-_HOSTILE_FLOATS = (math.nan, math.inf, -math.inf, 1e38, -1e38, 0.0, 1.0, -1.0, 4.0, 10.0, 21196.0)
-_COMMANDS = (400, 22, 21, 20, 176, 511, 512, 510, 520, 410, 519, 246, 65535)
-
-
-def hostile_message(rng: np.random.Generator, target: int) -> Message:
-    """A well-formed message for `target` with hostile or random field values (fuzzing)."""
-
-    def f() -> float:
-        return float(_HOSTILE_FLOATS[int(rng.integers(0, len(_HOSTILE_FLOATS)))])
-
-    def i(low: int, high: int) -> int:
-        return int(rng.integers(low, high))
-
-    d = dialect
-    kind = i(0, 10)
-    if kind == 0:
-        cmd = _COMMANDS[i(0, len(_COMMANDS))]
-        return d.MAVLink_command_long_message(target, 1, cmd, 0, *(f() for _ in range(7)))
-    if kind == 1:
-        cmd = _COMMANDS[i(0, len(_COMMANDS))]
-        return d.MAVLink_command_int_message(
-            target, 1, i(0, 256), cmd, 0, 0, f(), f(), f(), f(),
-            i(-(2**31), 2**31), i(-(2**31), 2**31), f(),
-        )  # fmt: skip
-    if kind == 2:
-        return d.MAVLink_set_position_target_local_ned_message(
-            0, target, 1, i(0, 30), i(0, 65536), *(f() for _ in range(11))
-        )
-    if kind == 3:
-        return d.MAVLink_set_position_target_global_int_message(
-            0, target, 1, i(0, 30), i(0, 65536), i(-(2**31), 2**31), i(-(2**31), 2**31),
-            *(f() for _ in range(9)),
-        )  # fmt: skip
-    if kind == 4:
-        names = (b"WPNAV_SPEED", b"GUID_TIMEOUT", b"SIM_TAU_SPD", b"SIM_SPD_MIN", b"SYSID_THISMAV")
-        name = names[i(0, len(names))] if i(0, 2) else rng.bytes(i(0, 17))
-        return d.MAVLink_param_set_message(target, 1, name, f(), i(0, 11))
-    if kind == 5:
-        return d.MAVLink_param_request_read_message(target, 1, rng.bytes(i(0, 17)), i(-5, 40))
-    if kind == 6:
-        return d.MAVLink_set_mode_message(target, i(0, 256), i(0, 2**32))
-    if kind == 7:
-        return d.MAVLink_request_data_stream_message(target, 1, i(0, 256), i(0, 65536), i(0, 3))
-    if kind == 8:
-        return d.MAVLink_file_transfer_protocol_message(0, target, 1, list(rng.bytes(251)))
-    return d.MAVLink_timesync_message(i(0, 2**62), i(-(2**62), 2**62))

@@ -1,0 +1,146 @@
+"""The phases of a live run, on its `LiveRun`: preflight (heartbeats, agents started, mission
+out, every agent ready), the go and the watched flight (`flight_step`), and the ending. Every
+wall time is read on the run's clock."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from agent.bus import wire
+from gcs.live.state import LiveRun, Outcome
+
+MISSION_REPEAT_S = 1.0
+GO_REPEAT_S = 0.5
+GO_TIMEOUT_S = 20.0
+"""Wall seconds for every agent to report guiding after the go."""
+ABORT_CONFIRM_S = 5.0
+
+
+def fly(run: LiveRun, mission: bytes, preflight_timeout_s: float) -> Outcome:
+    """Preflight (heartbeats, agents started, mission out, every agent ready), then the go and
+    the watched flight."""
+    outcome = preflight(run, mission, preflight_timeout_s)
+    return outcome if outcome is not None else flight(run)
+
+
+def preflight(run: LiveRun, mission: bytes, timeout_s: float) -> Outcome | None:
+    """Until every agent is ready and every vehicle's position known; an outcome if the run
+    ends before (a vehicle lost, or the time is up)."""
+    deadline = run.clock() + timeout_s
+
+    def ended(waiting_for: str) -> Outcome | None:
+        if (why := run.lost()) is not None:
+            run.reason = why
+            return "lost_vehicle"
+        if run.clock() > deadline:
+            run.reason = f"preflight not done in {timeout_s:.0f} s: {waiting_for}"
+            return "timeout"
+        return None
+
+    vehicles = run.watch.vehicles
+    while silent := [k for k, v in vehicles.items() if not v.via_bus and v.system_id is None]:
+        if (outcome := ended(f"no heartbeat from vehicle(s) {silent}")) is not None:
+            return outcome
+        run.pump()
+    run.launcher.start_agents(run.watch.system_ids())
+    run.event("agents started")
+    last_mission = -math.inf
+    early: set[int] = set()
+    while True:
+        ready = all(run.status.get(k) in ("ready", "guiding") for k in run.ids)
+        if ready and run.positions() is not None:
+            return None
+        now = run.clock()
+        waiting = any(run.status.get(k) in (None, "waiting_mission") for k in run.ids)
+        if waiting and now - last_mission >= MISSION_REPEAT_S:
+            last_mission = now
+            run.bus.put_raw(wire.mission_key(run.launcher.swarm), mission)
+        for k in run.ids:
+            if run.status.get(k) == "guiding" and k not in early:
+                early.add(k)
+                run.event("started guiding before the go", k, level="WARN")
+        if (outcome := ended(run.describe_agents())) is not None:
+            return outcome
+        run.pump()
+
+
+def flight(run: LiveRun) -> Outcome:
+    """The go (t = 0), repeated until every agent guides, and the watched flight."""
+    run.start_clock()
+    run.event("go: every agent ready, t = 0")
+    go = wire.encode_command(wire.CommandMessage("go"))
+    go_deadline = run.clock() + GO_TIMEOUT_S
+    last_go = -math.inf
+    all_guiding = False
+    while True:
+        now = run.clock()
+        if not all_guiding:
+            if all(run.status.get(k) in ("guiding", "arrived") for k in run.ids):
+                all_guiding = True
+                run.event("every agent guiding")
+            elif now > go_deadline:
+                run.reason = f"not every agent guiding {GO_TIMEOUT_S:.0f} s after the go: " + (
+                    run.describe_agents()
+                )
+                return "timeout"
+            elif now - last_go >= GO_REPEAT_S:
+                last_go = now
+                run.bus.put_raw(wire.command_key(run.launcher.swarm), go)
+        if (outcome := flight_step(run)) is not None:
+            return outcome
+
+
+def flight_step(run: LiveRun) -> Outcome | None:
+    """One pass of the watched flight, after the go: poll the links and the bus, check for
+    contacts, and on each tick of the vehicles' clock record a frame and test for arrival and
+    the time limit. The outcome once the run is over (why in `run.reason`), else None. The
+    flight loop and the GCS benchmark both run on it."""
+    assert run.t0_ms is not None
+    moved = run.pump()
+    positions = run.positions()
+    assert positions is not None  # every vehicle's position was known before the go
+    # Between ticks too (every CONTACT_CHECK_MS): no contact slips by between frames.
+    run.observe(positions, moved)
+    if (why := run.lost()) is not None:
+        run.reason = why
+        return "lost_vehicle"
+    # Tick on the vehicles' clock; a poll that spans several periods yields one frame.
+    dt = run.scenario.params.sample_period_s
+    tick = math.floor((run.vehicle_time_ms() - run.t0_ms) / 1000.0 / dt + 1e-9)
+    if tick < run.ticks:
+        return None
+    run.skipped_ticks += tick - run.ticks
+    run.time_s = tick * dt
+    run.ticks = tick + 1
+    run.observe(positions, moved, tick=True)
+    run.recorder.log_frame(run.frame(positions))
+    radius = run.scenario.arrival_radius_m
+    if np.linalg.norm(positions.mean(axis=0) - run.scenario.target_array) <= radius:
+        run.arrived_at = run.time_s
+        run.reason = f"centroid within {radius:.0f} m of the target"
+        return "arrived"
+    if run.time_s >= run.scenario.duration_s:
+        run.reason = f"duration {run.scenario.duration_s:.0f} s reached"
+        return "timeout"
+    return None
+
+
+def end_run(run: LiveRun, outcome: Outcome) -> None:
+    """Record and say how the run ended, then end the flight: "hold" after an arrival, "abort"
+    otherwise (the agents' abort action: hold for the vehicles this GCS started), and wait a
+    bounded time for the agents to say so; the launcher then ends every process. An agent that
+    never heard it still holds: SIGTERM makes a flying agent leave its vehicle holding."""
+    run.ending = True
+    if run.t0_ms is None:  # ended before the go: its events still go on sim_time
+        run.start_clock()
+    level = "INFO" if outcome == "arrived" else "WARN"
+    run.event(f"mission ended: {outcome} ({run.reason})", level=level)
+    run.say(f"{run.stamp()} mission ended: {outcome} ({run.reason}); holding every vehicle")
+    command = wire.CommandMessage("hold" if outcome == "arrived" else "abort")
+    run.bus.put_raw(wire.command_key(run.launcher.swarm), wire.encode_command(command))
+    deadline = run.clock() + ABORT_CONFIRM_S
+    flying = ("guiding", "arrived", "ready")
+    while run.clock() < deadline and any(run.status.get(k) in flying for k in run.ids):
+        run.pump()

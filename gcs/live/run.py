@@ -1,0 +1,225 @@
+"""`run_live`: one live run from start to summary. It starts the fleet (unless attached), the
+GCS's bus session and watch, flies the phases on a `LiveRun`, ends every process and
+summarises; Ctrl-C and SIGTERM only request the abort (`_stop_on_signals`)."""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from types import FrameType
+from typing import Any, TextIO
+
+from agent.bus import Bus, BusConfigError, BusSettings, wire
+from agent.mission import MissionSpec
+from agent.scenario import Scenario
+from gcs.launch import GCS_SLOT, SwarmLauncher
+from gcs.live.monitor import DiagFeed, DiagLog
+from gcs.live.phases import end_run, fly
+from gcs.live.state import LiveRun, Outcome, StopError, StopRequest
+from gcs.live.watch import MavlinkWatch
+from gcs.metrics import RunMetrics
+from gcs.record import RunRecorder, SinkFactory, default_blueprint
+from gcs.sim import mission_geometry
+from gcs.summary import RunSummary, run_summary
+
+GCS_BUS_ID = 255
+"""Bus id of the ground station's session: its MAVLink system id, outside the agents' ids
+(1..wire.MAX_AGENT_ID = 250), so no agent's state is ever refused as the GCS's own."""
+
+
+class _StartError(Exception):
+    """The fleet or the bus session could not be started."""
+
+
+def run_live(
+    scenario: Scenario,
+    seed: int,
+    out_dir: Path,
+    speedup: float,
+    *,
+    status_out: TextIO | None = sys.stdout,
+    preflight_timeout_s: float = 120.0,
+    attach: Sequence[str] = (),
+    autopilot: str = "ardupilot",
+    extra_sinks: SinkFactory | None = None,
+    finish: Callable[[RunSummary], None] | None = None,
+    clock: Callable[[], float] = time.monotonic,
+) -> RunSummary:
+    """Fly one live run; returns its summary (the `swarm-gcs sim` row plus `outcome`,
+    `reason` and `recording`). Ends every child process before returning, on any exit.
+
+    attach: one MAVLink connection per vehicle (no fleet is started); extra_sinks: a live viewer
+    besides DIR/run.rrd; finish: called with the summary before the signal handlers are
+    restored, so what it writes cannot be cut short by a second Ctrl-C or SIGTERM; clock: the
+    wall clock of the run, its bus session and its diagnostics."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    swarm = f"live-{uuid.uuid4().hex[:8]}"  # a fresh key space: no stray swarm can join in
+    mission = wire.encode_mission(MissionSpec.from_scenario(scenario).to_wire())
+    stop = StopRequest()
+    diags = DiagLog()
+    metrics = RunMetrics(aircraft_radius=scenario.params.aircraft_radius_m)
+    run: LiveRun | None = None
+    outcome: Outcome = "aborted"
+    reason = ""
+    with _stop_on_signals(stop):
+        with contextlib.ExitStack() as stack:
+            recorder = stack.enter_context(
+                live_recorder(out_dir / "run.rrd", f"{scenario.name}_seed{seed}_live", extra_sinks)
+            )
+            recorder.log_mission(mission_geometry(scenario))
+            try:
+                try:
+                    launcher, bus, watch, feed = _start(
+                        stack, scenario, seed, out_dir, speedup, swarm, attach, diags, autopilot,
+                        clock,
+                    )  # fmt: skip
+                except (RuntimeError, OSError, BusConfigError) as exc:
+                    raise _StartError(f"could not start the swarm: {exc}") from exc
+                run = LiveRun(
+                    scenario, launcher, bus, watch, diags, recorder, status_out, metrics,
+                    stop=stop, diag_feed=feed, clock=clock,
+                )  # fmt: skip
+                outcome = fly(run, mission, preflight_timeout_s)
+                reason = run.reason
+            except StopError as exc:
+                outcome, reason = "aborted", str(exc)
+            except _StartError as exc:
+                outcome, reason = "failed", str(exc)
+            if run is None and stop.reason is not None:  # stopped before the loop began
+                outcome, reason = "aborted", stop.reason
+            if metrics.collided_pairs or metrics.obstacle_hits:
+                outcome = "collision"  # the most important fact about a run, whatever ended it
+                reason = f"{_collisions(metrics)}; the run then ended: {reason}"
+            if run is not None:
+                run.reason = reason
+                end_run(run, outcome)
+            else:
+                recorder.log_event(0.0, f"mission ended: {outcome} ({reason})", level="WARN")
+        # Every child is ended and the recording closed.
+        summary = _summary(scenario, seed, speedup, run, diags, metrics, outcome, reason)
+        if finish is not None:
+            finish(summary)
+    return summary
+
+
+def live_recorder(
+    path: Path, name: str, extra_sinks: SinkFactory | None = None, **options: Any
+) -> RunRecorder:
+    """The recorder of a live run: small batches for live viewing; a batch the recorder's
+    thread is too far behind to take is dropped (counted, and said in an event) rather than
+    stall the watch. `options` go to RunRecorder (a benchmark's what-ifs)."""
+    return RunRecorder(
+        path, name=name, extra_sinks=extra_sinks, blueprint=default_blueprint(live=True),
+        batch_frames=5, drop_when_behind=True, **options,
+    )  # fmt: skip
+
+
+def _start(
+    stack: contextlib.ExitStack,
+    scenario: Scenario,
+    seed: int,
+    out_dir: Path,
+    speedup: float,
+    swarm: str,
+    attach: Sequence[str],
+    diags: DiagLog,
+    autopilot: str,
+    clock: Callable[[], float],
+) -> tuple[SwarmLauncher, Bus, MavlinkWatch, DiagFeed]:
+    """The fleet (unless attached), the GCS's bus session, its feed of the agents'
+    diagnostics (into `diags`) and its MAVLink watch, each registered on `stack` to be ended.
+    The agents start later, once their vehicles are heard."""
+    launcher = stack.enter_context(
+        SwarmLauncher(
+            out_dir, swarm, scenario, speedup, seed, agent_args=("--abort-action", "hold"),
+            attach=attach, fleet_args=("--autopilot", autopilot),
+        )
+    )  # fmt: skip
+    if not attach:
+        launcher.start_fleet()
+    bus = stack.enter_context(
+        Bus(
+            BusSettings(listen=(launcher.endpoint(GCS_SLOT),)),
+            swarm,
+            GCS_BUS_ID,
+            clock,
+            3.0,
+        )
+    )
+
+    feed = DiagFeed(bus, diags, clock)
+    addresses = launcher.addresses
+    bus_watched = [k for k in range(1, launcher.n + 1) if k not in addresses]
+    watch = MavlinkWatch(addresses, launcher.origin, bus_watched=bus_watched)
+    stack.callback(watch.close)
+    return launcher, bus, watch, feed
+
+
+def _collisions(metrics: RunMetrics) -> str:
+    parts = []
+    if metrics.collided_pairs:
+        parts.append(f"{len(metrics.collided_pairs)} vehicle pair(s) in contact")
+    if metrics.obstacle_hits:
+        parts.append(f"{len(metrics.obstacle_hits)} obstacle contact(s)")
+    return ", ".join(parts)
+
+
+def _summary(
+    scenario: Scenario,
+    seed: int,
+    speedup: float,
+    run: LiveRun | None,
+    diags: DiagLog,
+    metrics: RunMetrics,
+    outcome: Outcome,
+    reason: str,
+) -> RunSummary:
+    started = run is not None and run.started_wall > 0.0
+    wall = run.clock() - run.started_wall if run is not None and started else 0.0
+    sim_time = run.time_s if run is not None else 0.0
+    with diags.lock:
+        summary = run_summary(
+            scenario,
+            seed,
+            metrics,
+            sim_time_s=sim_time,
+            wall_time_s=wall,
+            arrived_at_s=run.arrived_at if run is not None else None,
+            qp_slack_ticks=diags.slack_ticks,
+            fallback_ticks=diags.fallback_ticks,
+            qp_inaccurate_ticks=diags.inaccurate_ticks,
+            solver_ms=list(diags.solver_ms),
+            tick_ms=list(diags.tick_ms),
+        )
+    summary["real_time_factor"] = sim_time / max(wall, 1e-9)
+    summary["outcome"], summary["reason"] = outcome, reason
+    summary["recording"], summary["speedup"] = "run.rrd", speedup
+    return summary
+
+
+@contextlib.contextmanager
+def _stop_on_signals(stop: StopRequest) -> Iterator[None]:
+    """SIGINT and SIGTERM request the abort while inside; the first one says why, later ones
+    change nothing (the ending is bounded). Signal handlers belong to the main thread:
+    elsewhere, nothing is installed."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        if stop.reason is None:
+            ctrl_c = signum == signal.SIGINT
+            stop.reason = "interrupted by the user (Ctrl-C)" if ctrl_c else "terminated (SIGTERM)"
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
