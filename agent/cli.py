@@ -105,11 +105,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="wall seconds allowed for guided mode, arming and takeoff",
     )  # fmt: skip
     p.add_argument(
+        "--vehicle-model", choices=("read", "mission"), default="read",
+        help="read (default): at preflight read the autopilot's velocity-loop parameters "
+        "(ArduCopter WPNAV_ACCEL, PSC_JERK_XY, ANGLE_MAX, WPNAV_SPEED; PX4 MPC_ACC_HOR_MAX, "
+        "MPC_JERK_MAX, MPC_TILTMAX_AIR, MPC_XY_VEL_MAX) and fly the MPC by them (stock "
+        "ArduCopter's, with a warning, when they cannot be read); mission: the mission's "
+        "parameters as they are",
+    )  # fmt: skip
+    p.add_argument(
         "--velocity-lag", type=float, default=None, metavar="S",
-        help="time constant of the vehicle's velocity loop, which the MPC predicts with "
-        "(default: the mission's velocity_lag_s, 0 in the shipped scenarios; the built-in "
-        "SITL's is 0.5 s, a tuned ArduPilot or PX4 copter's 0.3-0.6 s; 0: an ideal vehicle, as "
-        "the in-process simulator flies; at most 5)",
+        help="time constant of the vehicle's velocity loop, which the MPC predicts with, "
+        "replacing what was read or the mission's (default: none given; 0: an ideal vehicle; "
+        "at most 5)",
     )  # fmt: skip
     p.add_argument(
         "--actuation-delay", type=float, default=None, metavar="S",
@@ -188,6 +195,7 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         peer_drop_s=drop,
         stream_rate_hz=args.stream_rate,
         preflight_timeout_s=_positive(args.preflight_timeout, "--preflight-timeout"),
+        vehicle_model=args.vehicle_model,
         velocity_lag_s=(
             None
             if args.velocity_lag is None

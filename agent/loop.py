@@ -20,20 +20,34 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
 from agent.bus import Bus, BusSettings, wire
 from agent.decision import Decision, Guidance
-from agent.guidance.params import ConfigError
+from agent.guidance.params import ConfigError, GuidanceParams
 from agent.guidance.setpoint import altitude_hold_climb_rate
 from agent.mavlink.link import Heartbeat, LinkError, MavlinkLink, ShutdownError
 from agent.mavlink.messages import OwnState, own_state
 from agent.mavlink.modes import Autopilot, FlightMode, custom_mode, mode_label
 from agent.mission import MissionSpec
 from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerTable
+from agent.vehicle import (
+    ARDUCOPTER_PARAMS,
+    DEFAULT_RESPONSE,
+    PX4_PARAMS,
+    VelocityResponse,
+    response_from_params,
+    tuned_for,
+)
 
 log = logging.getLogger(__name__)
+
+VEHICLE_REPEAT_STATES = 25
+"""The vehicle model is said again every this many states (5 s at 5 Hz)."""
+PARAM_READ_TIMEOUT_S = 5.0
+"""Wall seconds to read the vehicle's velocity-loop parameters before assuming the defaults."""
 
 
 class OverrideWatch:
@@ -106,6 +120,9 @@ class AgentConfig:
     (replaces the mission's `actuation_delay_s`); None: the mission's value."""
     mission_timeout_s: float = math.inf
     """Wall seconds to wait for a mission on the bus."""
+    vehicle_model: Literal["read", "mission"] = "read"
+    """read: the guidance models the vehicle's velocity loop from its autopilot's parameters
+    (stock ArduCopter's when they cannot be read); mission: as the mission's parameters say."""
     wait_go: bool = False
     """After preflight, hold at altitude (status ready) until the GCS's go command."""
 
@@ -148,6 +165,9 @@ class Agent:
         self.spec = config.mission
         self.peers = PeerTable(config.agent_id, config.peer_stale_s, config.peer_drop_s)
         self.guidance: Guidance | None = None
+        self.response: VelocityResponse | None = None
+        """The vehicle's velocity loop as read at preflight (None: the mission's model)."""
+        self._vehicle_message: wire.VehicleMessage | None = None
         self.own: OwnState | None = None
 
     def current_status(self) -> wire.AgentStatus:
@@ -199,8 +219,26 @@ class Agent:
                     armed=beat is not None and beat.armed,
                 )
             )
+            if self._vehicle_message is not None and self._seq % VEHICLE_REPEAT_STATES == 0:
+                self.bus.publish_vehicle(self._vehicle_message)  # for a GCS that joined late
         except Exception:  # a closing session must not take the loop down
             log.exception("agent %d: state publish failed", self.config.agent_id)
+
+    def _publish_vehicle(self, params: GuidanceParams) -> None:
+        """Say what the vehicle's parameters were and which model the guidance flies by."""
+        r = self.response or DEFAULT_RESPONSE
+        source = r.source if self.response is not None else "the mission's model"
+        message = wire.VehicleMessage(
+            id=self.config.agent_id, source=source, read=dict(r.read),
+            accel_max_mps2=params.accel_tangential_max_mps2, jerk_max_mps3=r.jerk_max_mps3,
+            lean_max_deg=math.degrees(r.lean_max_rad), speed_max_mps=params.speed_max_mps,
+            lag_s=params.velocity_lag_s,
+        )  # fmt: skip
+        try:
+            self.bus.publish_vehicle(message)
+        except Exception:  # a closing session must not take the loop down
+            log.exception("agent %d: vehicle publish failed", self.config.agent_id)
+        self._vehicle_message = message
 
     def _idle(self) -> None:
         """Runs between polls of every wait: cancels on shutdown, keeps the swarm informed."""
@@ -241,6 +279,8 @@ class Agent:
         self.status = "preflight"
         link.wait_heartbeat(cfg.heartbeat_timeout_s, idle)
         link.request_streams(cfg.stream_rate_hz, cfg.heartbeat_timeout_s, idle)
+        if cfg.vehicle_model == "read":
+            self.response = read_response(link, cfg.agent_id, idle)
         deadline = self.clock() + cfg.preflight_timeout_s
 
         def left() -> float:
@@ -320,14 +360,17 @@ class Agent:
         assert self.spec is not None
         cfg, link = self.config, self.link
         spec = self.spec
-        # This vehicle's own response, where given, replaces the mission's.
+        # The guidance flies this vehicle's own velocity loop: as read from it (unless told to keep
+        # the mission's model), then as given on the command line.
+        params = spec.params if self.response is None else tuned_for(spec.params, self.response)
         params = dataclasses.replace(
-            spec.params,
-            velocity_lag_s=_given_or(cfg.velocity_lag_s, spec.params.velocity_lag_s),
-            actuation_delay_s=_given_or(cfg.actuation_delay_s, spec.params.actuation_delay_s),
+            params,
+            velocity_lag_s=_given_or(cfg.velocity_lag_s, params.velocity_lag_s),
+            actuation_delay_s=_given_or(cfg.actuation_delay_s, params.actuation_delay_s),
         )
         spec = dataclasses.replace(spec, params=params)
         self.guidance = Guidance(cfg.agent_id, spec)
+        self._publish_vehicle(params)
         period_ms = round(self.spec.params.sample_period_s * 1000)
         next_tick_ms: int | None = None
         # Everything alive now (modules, sessions, the MPC) lives as long as the process: take
@@ -502,3 +545,26 @@ def _default_link(config: AgentConfig) -> MavlinkLink:
 
 def _default_bus(config: AgentConfig, vehicle_clock: Callable[[], float]) -> Bus:
     return Bus(config.bus, config.swarm, config.agent_id, vehicle_clock, config.peer_drop_s)
+
+
+def read_response(link: MavlinkLink, agent_id: int, idle: Callable[[], None]) -> VelocityResponse:
+    """The vehicle's velocity loop from its autopilot's parameters; the stock ArduCopter loop,
+    with a warning, when they cannot be read."""
+    px4 = link.autopilot is Autopilot.PX4
+    names = PX4_PARAMS if px4 else ARDUCOPTER_PARAMS
+    values = link.read_params(names, PARAM_READ_TIMEOUT_S, idle)
+    response = response_from_params(px4, values)
+    if response is None:
+        missing = [n for n in names if n not in values]
+        log.warning(
+            "agent %d: cannot read the vehicle's velocity loop (%s); assuming %s",
+            agent_id, ", ".join(missing) or "values out of range", DEFAULT_RESPONSE.source,
+        )  # fmt: skip
+        return DEFAULT_RESPONSE
+    log.info(
+        "agent %d: vehicle %s: accel %.2f m/s^2, jerk %.1f m/s^3, lean %.0f deg, speed %.1f m/s"
+        " -> MPC lag %.2f s", agent_id, response.source, response.accel_limit_mps2,
+        response.jerk_max_mps3, math.degrees(response.lean_max_rad), response.speed_max_mps,
+        response.lag_s,
+    )  # fmt: skip
+    return response

@@ -398,19 +398,14 @@ def load_scenario(path: Path, defaults_path: Path | None = None) -> Scenario:
 
 
 def on_sitl_vehicle(
-    scenario: Scenario,
-    velocity_lag_s: float,
-    actuation_delay_s: float = 0.0,
-    *,
-    compensate_delay: bool = False,
+    scenario: Scenario, actuation_delay_s: float = 0.0, *, compensate_delay: bool = False
 ) -> Scenario:
-    """The scenario as a live run flies it: the built-in SITL's vehicle, the MPC's velocity-lag
-    model, and the live chain's actuation delay (tick latency times the speed-up), which the
-    guidance predicts ahead over (`actuation_delay_s` of the params) if compensate_delay."""
+    """The scenario as a live run flies it: the built-in SITL's vehicle (whose velocity loop the
+    agents read from its parameters, as on board) and the live chain's actuation delay (tick
+    latency times the speed-up), which the guidance predicts ahead over (`actuation_delay_s`
+    of the params) if compensate_delay."""
     params = dataclasses.replace(
-        scenario.params,
-        velocity_lag_s=velocity_lag_s,
-        actuation_delay_s=actuation_delay_s if compensate_delay else 0.0,
+        scenario.params, actuation_delay_s=actuation_delay_s if compensate_delay else 0.0
     )
     return dataclasses.replace(
         scenario,

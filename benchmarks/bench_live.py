@@ -26,8 +26,6 @@ from agent.scenario import load_scenario, on_sitl_vehicle
 from gcs.sim import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
-AGENT_VELOCITY_LAG_S = 0.5
-"""swarm-agent's default --velocity-lag: the SITL vehicle's speed time constant."""
 
 
 def live(scenario_path: Path, seed: int, speedup: float) -> dict[str, Any]:
@@ -82,7 +80,7 @@ def main() -> None:
             )  # fmt: skip
             ideal = simulate(scenario, seed).summary
             print(line("sim, ideal vehicle", ideal), flush=True)
-            flown = on_sitl_vehicle(scenario, AGENT_VELOCITY_LAG_S, speedup * tick_p99_s)
+            flown = on_sitl_vehicle(scenario, speedup * tick_p99_s)
             sitl = simulate(flown, seed).summary
             print(line("sim, SITL vehicle", sitl), flush=True)
             safe = row["collisions_uav"] == 0 and row["collisions_obstacle"] == 0

@@ -1,15 +1,16 @@
 """Every shipped scenario over 10 seeds in the in-process simulator, against issue 2's bars.
 
     python -m benchmarks.bench_scenarios [--seeds 10] [--jobs 2] [--out runs/bench]
-                                         [--sitl-vehicle LAG DELAY [--compensate-delay]]
+                                         [--sitl-vehicle DELAY [--compensate-delay]]
                                          [--scenario NAME ...]
 
 Bars: 0 UAV and 0 obstacle collisions, every run arrives, d_mean_final_m within 10 % of d_bar,
 and s2_n10 at least 20 times faster than real time (measured on a run of its own, since
 parallel runs share the cores). Writes the per-run summaries to OUT/scenarios.json.
-With --sitl-vehicle every run flies the built-in SITL's vehicle instead of the ideal one, the MPC
-modelling a velocity lag LAG s, each setpoint acting DELAY s late (a live run's conditions);
-with --compensate-delay the guidance also knows DELAY and predicts ahead over it.
+With --sitl-vehicle every run flies the built-in SITL's ArduCopter (stock parameters) instead of
+the ideal vehicle, the agents' MPC modelling its velocity loop from those parameters as the agent
+does on board, each setpoint acting DELAY s late (a live run's conditions); with
+--compensate-delay the guidance also knows DELAY and predicts ahead over it.
 """
 
 from __future__ import annotations
@@ -24,11 +25,11 @@ from agent.scenario import load_scenario, on_sitl_vehicle, shipped_scenarios
 from gcs.sim import simulate
 
 
-def fly(job: tuple[Path, int, tuple[float, float] | None, bool]) -> dict[str, Any]:
+def fly(job: tuple[Path, int, float | None, bool]) -> dict[str, Any]:
     path, seed, sitl_vehicle, compensate = job
     scenario = load_scenario(path)
     if sitl_vehicle is not None:
-        scenario = on_sitl_vehicle(scenario, *sitl_vehicle, compensate_delay=compensate)
+        scenario = on_sitl_vehicle(scenario, sitl_vehicle, compensate_delay=compensate)
     return simulate(scenario, seed).summary
 
 
@@ -37,14 +38,14 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", default="runs/bench")
-    parser.add_argument("--sitl-vehicle", type=float, nargs=2, metavar=("LAG", "DELAY"))
+    parser.add_argument("--sitl-vehicle", type=float, metavar="DELAY")
     parser.add_argument(
         "--compensate-delay", action="store_true",
         help="with --sitl-vehicle: the guidance predicts ahead over DELAY (actuation_delay_s)",
     )  # fmt: skip
     parser.add_argument("--scenario", action="append", help="only these (names); default all")
     args = parser.parse_args()
-    sitl = tuple(args.sitl_vehicle) if args.sitl_vehicle else None
+    sitl = args.sitl_vehicle
     paths = [p for p in shipped_scenarios() if not args.scenario or p.stem in args.scenario]
     jobs = [
         (path, seed, sitl, args.compensate_delay) for path in paths for seed in range(args.seeds)

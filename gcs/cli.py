@@ -309,8 +309,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument(
         "--vehicle", choices=["ideal", "sitl"], default=None,
         help="ideal: eq. 1 flies the guidance inputs (the paper, default); sitl: the built-in "
-        "SITL's closed loop follows velocity setpoints, as in a live run (add --set "
-        "velocity_lag_s=0.5 for the lag model swarm-agent flies with)",
+        "SITL's ArduCopter (stock parameters) follows velocity setpoints, as in a live run, "
+        "and every agent flies its MPC by the vehicle's parameters, as swarm-agent does",
     )  # fmt: skip
     sim.add_argument(
         "--actuation-delay", type=float, default=None, metavar="S",

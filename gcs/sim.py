@@ -14,6 +14,7 @@ delay, as the vehicles of a live run do.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import deque
@@ -31,10 +32,11 @@ from agent.guidance.saa import Topology, d_mean, swarm_topology
 from agent.mission import MissionSpec
 from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerTable
 from agent.scenario import Scenario, initial_states
-from agent.vehicle import HEADING, SPEED
+from agent.vehicle import ARDUCOPTER_PARAMS, HEADING, SPEED, response_from_params, tuned_for
 from gcs.metrics import RunMetrics
 from gcs.summary import RunSummary, run_summary
 from gcs.trace import MissionGeometry, SwarmFrame
+from sitl.params import ARDUPILOT, ParamStore
 from sitl.plant import FleetPlant, IdealFleet, SetpointFleet
 
 FloatArray = NDArray[np.float64]
@@ -125,17 +127,23 @@ def simulate(
     rng = np.random.default_rng(seed)
     spec = MissionSpec.from_scenario(scenario)
     obstacles = spec.mission.obstacles
-    agents = [Guidance(i + 1, spec) for i in range(n)]
     peers = [PeerTable(i + 1, PEER_STALE_S, PEER_DROP_S) for i in range(n)]
     physics_dt = dt / max(1, round(dt / PHYSICS_SUBSTEP_S))
     plant: FleetPlant
     if scenario.sim.vehicle == "sitl":
+        # The built-in SITL's ArduCopter with its stock parameters; each agent reads them and
+        # flies its MPC by them, as on board.
+        vehicle = ParamStore(1, table=ARDUPILOT)
         plant = SetpointFleet(
-            initial_states(scenario, seed), limits, scenario.geo.altitude_m,
-            scenario.sim.actuation_delay_s, physics_dt=physics_dt,
+            initial_states(scenario, seed), vehicle.limits(), scenario.geo.altitude_m,
+            scenario.sim.actuation_delay_s, gains=vehicle.gains(), physics_dt=physics_dt,
         )  # fmt: skip
+        response = response_from_params(False, {k: vehicle[k] for k in ARDUCOPTER_PARAMS})
+        assert response is not None  # the SITL's own defaults are in range
+        spec = dataclasses.replace(spec, params=tuned_for(spec.params, response))
     else:
         plant = IdealFleet(initial_states(scenario, seed), limits, physics_dt)
+    agents = [Guidance(i + 1, spec) for i in range(n)]
     bus = SimBus(
         n, scenario.sim.comm_range_m, round(scenario.sim.latency_s / dt),
         scenario.sim.loss_probability, rng,

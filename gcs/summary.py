@@ -60,6 +60,8 @@ class RunSummary(TypedDict):
     """Live runs: arrived, aborted, collision, lost_vehicle, timeout or failed."""
     reason: NotRequired[str]
     speedup: NotRequired[float]
+    vehicle_models: NotRequired[dict[str, dict[str, Any]]]
+    """Live runs: what each agent read of its vehicle (by agent id) and the model it flew by."""
 
 
 def percentiles_ms(samples: list[float]) -> Percentiles:

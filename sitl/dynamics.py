@@ -1,24 +1,25 @@
 """Closed-loop response of a fleet of multicopters to velocity, yaw and altitude setpoints.
 
-Horizontal motion is the paper's eq. 1 (`sitl.model.step_fleet`) driven by first-order lags:
+The horizontal velocity loop is ArduCopter's, as its position controller shapes a velocity
+setpoint in GUIDED (AC_PosControl's input_vel_accel_xy, AP_Math's shape_vel_accel_xy): a
+kinematic target velocity v_t is driven towards the setpoint v_sp with an acceleration a_t
 
-    u_V   = (V_sp - V) / tau_v                              (clipped by the model's limits)
-    u_psi = psi_dot_ff + wrap(course_sp - psi) / tau_psi    (ditto)
+    a_t -> limit(K (v_sp - v_t), accel_max),  K = jerk_max / accel_max,
+    |d a_t / dt| <= jerk_max,
 
-where V_sp = |v_sp| and course_sp = atan2 of the horizontal velocity setpoint v_sp (ENU), and
-psi_dot_ff is the rate at which the setpoint itself turns (the vehicle measures it over a stream
-of velocity setpoints, see `sitl.autopilot`); without it the course would lag a turning setpoint
-by psi_dot * tau_psi. The yaw-rate field of a setpoint turns the body, not the course, as on
-ArduPilot: a fixed LOCAL_NED velocity with a yaw rate flies straight while the body spins.
-A multicopter can accelerate in any direction from a hover, which eq. 1 cannot express, so
-below `snap_speed` the course jumps straight to the setpoint's course.
-With a zero velocity setpoint the course is held and the vehicle decelerates.
+so a step is a jerk-limited ramp at accel_max (WPNAV_ACCEL) that ends in an exponential approach
+with time constant accel_max / jerk_max (PSC_JERK_XY). The airframe follows the target through
+a first-order lag tau_track (its attitude and sensing), its acceleration capped by the lean
+angle, g tan(lean_max) (ANGLE_MAX). Rise times fit the real firmware's recorded step responses
+(../shared/arducopter/, tests/test_sitl_step_response.py). Speed and course (eq. 1's V, psi) are
+read off the velocity; the course holds while the vehicle is still.
 
 The vertical channel is separate and first order: a climb-rate command (from an altitude target
 through 1/tau_z, or given directly), clipped to the climb and descent limits, followed by the
 vertical speed with time constant tau_w. The ground is at altitude 0 (home): a vehicle on it does
 not move horizontally. Body yaw is its own state: it turns towards a yaw target through 1/tau_yaw,
-or at a commanded rate, clipped to the yaw-rate limit.
+or at a commanded rate, clipped to the yaw-rate limit; a yaw rate turns the body, not the path,
+as on ArduPilot.
 
 Everything is in the mission convention (ENU, psi and yaw counter-clockwise from east); MAVLink's
 conventions are applied by `agent.frames` at the protocol boundary. Pure: numpy in, numpy out.
@@ -36,7 +37,7 @@ from numpy.typing import NDArray
 
 from agent.guidance.geometry import wrap_angle
 from agent.vehicle import HEADING, SPEED, STATE_WIDTH, VehicleLimits, X, Y
-from sitl.model import step_fleet, velocity_of
+from sitl.model import velocity_of
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -46,14 +47,20 @@ GRAVITY_MPS2 = 9.80665
 
 @dataclass(frozen=True)
 class Gains:
-    """Time constants of one vehicle's closed loops, and its vertical and yaw limits."""
+    """One vehicle's closed loops and their limits. The horizontal defaults are ArduCopter's
+    stock parameters (WPNAV_ACCEL 250 cm/s/s, PSC_JERK_XY 5 m/s/s/s, ANGLE_MAX 30 deg)."""
 
-    tau_speed_s: float = 0.5
-    tau_course_s: float = 0.5
+    accel_max_mps2: float = 2.5
+    """Acceleration of the kinematic velocity target (WPNAV_ACCEL)."""
+    jerk_max_mps3: float = 5.0
+    """Jerk of the kinematic velocity target (PSC_JERK_XY)."""
+    lean_max_rad: float = math.radians(30.0)
+    """Largest lean angle; the airframe's acceleration is at most g tan of it (ANGLE_MAX)."""
+    tau_track_s: float = 0.2
+    """The airframe behind its kinematic target (fitted to the recorded responses)."""
     tau_alt_s: float = 1.0
     tau_climb_s: float = 0.3
     tau_yaw_s: float = 0.5
-    snap_speed_mps: float = 0.3
     climb_max_mps: float = 2.5
     descent_max_mps: float = 1.5
     yaw_rate_max_rps: float = 1.5
@@ -62,6 +69,12 @@ class Gains:
         for name, value in vars(self).items():
             if not (np.isfinite(value) and value > 0.0):
                 raise ValueError(f"gain {name} must be a positive finite number, got {value}")
+        if self.lean_max_rad >= math.pi / 2.0:
+            raise ValueError("lean_max_rad must be below 90 degrees")
+
+    @property
+    def lean_accel_mps2(self) -> float:
+        return GRAVITY_MPS2 * math.tan(self.lean_max_rad)
 
 
 @dataclass
@@ -80,6 +93,10 @@ class FleetState:
     """(N,): body turn rate, counter-clockwise (rad/s)."""
     accel: FloatArray
     """(N, 2): horizontal acceleration east, north over the last step (m/s^2), for attitude."""
+    target_vel: FloatArray
+    """(N, 2): the velocity loop's kinematic target velocity, east and north (m/s)."""
+    target_accel: FloatArray
+    """(N, 2): its acceleration (m/s^2)."""
 
     @classmethod
     def zeros(cls, n: int) -> FleetState:
@@ -90,6 +107,8 @@ class FleetState:
             yaw=np.zeros(n),
             yaw_rate=np.zeros(n),
             accel=np.zeros((n, 2)),
+            target_vel=np.zeros((n, 2)),
+            target_accel=np.zeros((n, 2)),
         )
 
     def __len__(self) -> int:
@@ -102,7 +121,6 @@ class CommandRow(NamedTuple):
 
     vel_east: float = 0.0
     vel_north: float = 0.0
-    course_rate_ff: float = 0.0
     alt_target: float = math.nan
     climb_rate: float = 0.0
     yaw_target: float = math.nan
@@ -120,7 +138,6 @@ class FleetCommands:
 
     vel_east: FloatArray
     vel_north: FloatArray
-    course_rate_ff: FloatArray
     alt_target: FloatArray
     climb_rate: FloatArray
     yaw_target: FloatArray
@@ -134,7 +151,6 @@ class FleetCommands:
         return cls(
             vel_east=np.zeros(n),
             vel_north=np.zeros(n),
-            course_rate_ff=np.zeros(n),
             alt_target=nan.copy(),
             climb_rate=np.zeros(n),
             yaw_target=nan.copy(),
@@ -145,11 +161,10 @@ class FleetCommands:
     @classmethod
     def from_rows(cls, rows: Sequence[CommandRow]) -> FleetCommands:
         """The fleet's commands from one row per vehicle (at least one), in vehicle order."""
-        ve, vn, ff, alt, climb, yaw_t, yaw_rate, motors = zip(*rows, strict=True)
+        ve, vn, alt, climb, yaw_t, yaw_rate, motors = zip(*rows, strict=True)
         return cls(
             vel_east=np.asarray(ve, dtype=np.float64),
             vel_north=np.asarray(vn, dtype=np.float64),
-            course_rate_ff=np.asarray(ff, dtype=np.float64),
             alt_target=np.asarray(alt, dtype=np.float64),
             climb_rate=np.asarray(climb, dtype=np.float64),
             yaw_target=np.asarray(yaw_t, dtype=np.float64),
@@ -191,12 +206,13 @@ class FleetModel:
         self.gain_columns: FloatArray = np.array(
             [
                 (
-                    k.tau_speed_s,
-                    k.tau_course_s,
+                    k.accel_max_mps2,
+                    k.jerk_max_mps3,
+                    k.lean_accel_mps2,
+                    k.tau_track_s,
                     k.tau_alt_s,
                     k.tau_climb_s,
                     k.tau_yaw_s,
-                    k.snap_speed_mps,
                     k.climb_max_mps,
                     k.descent_max_mps,
                     k.yaw_rate_max_rps,
@@ -204,14 +220,17 @@ class FleetModel:
                 for k in self._gains
             ],
             dtype=np.float64,
-        ).reshape(-1, 9)
-        # step_fleet takes one VehicleLimits: step vehicles that share limits together.
-        groups: dict[VehicleLimits, list[int]] = {}
-        for i, lim in enumerate(self._limits):
-            groups.setdefault(lim, []).append(i)
-        self.limit_groups: list[tuple[VehicleLimits, NDArray[np.intp]]] = [
-            (lim, np.asarray(idx, dtype=np.intp)) for lim, idx in groups.items()
-        ]
+        ).reshape(-1, 10)
+        self.speed_max: FloatArray = np.array(
+            [lim.speed_max_mps for lim in self._limits], dtype=np.float64
+        )
+
+
+def _limit_rows(v: FloatArray, length: FloatArray) -> FloatArray:
+    """Each row of v (N, 2) scaled down to at most its `length` (N,)."""
+    norm = np.hypot(v[:, 0], v[:, 1])
+    scale = np.where(norm > length, length / np.maximum(norm, 1e-12), 1.0)
+    return np.asarray(v * scale[:, None], dtype=np.float64)
 
 
 def step(state: FleetState, cmd: FleetCommands, model: FleetModel, dt: float) -> FleetState:
@@ -219,33 +238,41 @@ def step(state: FleetState, cmd: FleetCommands, model: FleetModel, dt: float) ->
     n = len(state)
     if dt <= 0.0 or n == 0:
         return state
-    tau_v, tau_psi, tau_z, tau_w, tau_yaw, snap, climb_max, descent_max, yaw_rate_max = (
-        model.gain_columns.T
-    )
-    hz = state.horizontal.copy()
+    (accel_max, jerk_max, lean_accel, tau_track, tau_z, tau_w, tau_yaw, climb_max, descent_max,
+     yaw_rate_max) = model.gain_columns.T  # fmt: skip
     motors = cmd.motors_on.astype(np.bool_)
     airborne = motors & ((state.alt > 0.0) | (state.climb > 0.0))
 
-    # Horizontal: eq. 1 under first-order speed and course loops; no sliding on the ground.
-    ve = np.where(airborne & np.isfinite(cmd.vel_east), cmd.vel_east, 0.0)
-    vn = np.where(airborne & np.isfinite(cmd.vel_north), cmd.vel_north, 0.0)
-    v_sp = np.hypot(ve, vn)
-    moving = v_sp > 1e-6
-    course_sp = np.where(moving, np.arctan2(vn, ve), hz[:, HEADING])
-    snap_now = moving & (hz[:, SPEED] < snap) & (v_sp > snap)
-    hz[:, HEADING] = np.where(snap_now, course_sp, hz[:, HEADING])
-    ff = np.where(moving & np.isfinite(cmd.course_rate_ff), cmd.course_rate_ff, 0.0)
-    # The speed loop tracks the setpoint's part along the course: a setpoint off to the side or
-    # behind brakes the vehicle while it turns, as a multicopter's velocity loop does, rather
-    # than speeding it up along a course it is leaving.
-    along = v_sp * np.cos(course_sp - hz[:, HEADING])
-    u_speed = (np.maximum(along, 0.0) - hz[:, SPEED]) / tau_v
-    u_course = ff + wrap_angle(course_sp - hz[:, HEADING]) / tau_psi
-    for lim, idx in model.limit_groups:
-        hz[idx] = step_fleet(hz[idx], u_speed[idx], u_course[idx], lim, dt, substep=dt)
-    hz[~airborne, SPEED] = 0.0
-    hz[~airborne, X] = state.horizontal[~airborne, X]
-    hz[~airborne, Y] = state.horizontal[~airborne, Y]
+    # Horizontal: the kinematic target shaped towards the setpoint (acceleration- and
+    # jerk-limited), the airframe following it; no sliding on the ground.
+    setpoint = np.column_stack(
+        (
+            np.where(airborne & np.isfinite(cmd.vel_east), cmd.vel_east, 0.0),
+            np.where(airborne & np.isfinite(cmd.vel_north), cmd.vel_north, 0.0),
+        )
+    )
+    setpoint = _limit_rows(setpoint, model.speed_max)
+    gain = (jerk_max / accel_max)[:, None]
+    wanted = _limit_rows((setpoint - state.target_vel) * gain, accel_max)
+    target_accel = state.target_accel + _limit_rows(wanted - state.target_accel, jerk_max * dt)
+    target_vel = state.target_vel + target_accel * dt
+    velocity = velocity_of(state.horizontal)
+    follow = 1.0 - np.exp(-dt / tau_track)
+    change = _limit_rows((target_vel - velocity) * follow[:, None], lean_accel * dt)
+    new_velocity = velocity + change
+    hz = state.horizontal.copy()
+    hz[:, X : Y + 1] += 0.5 * (velocity + new_velocity) * dt
+    speed = np.hypot(new_velocity[:, 0], new_velocity[:, 1])
+    hz[:, SPEED] = speed
+    hz[:, HEADING] = np.where(
+        speed > 1e-3, np.arctan2(new_velocity[:, 1], new_velocity[:, 0]), hz[:, HEADING]
+    )
+    grounded = ~airborne
+    hz[grounded, SPEED] = 0.0
+    hz[grounded, X] = state.horizontal[grounded, X]
+    hz[grounded, Y] = state.horizontal[grounded, Y]
+    target_vel[grounded] = 0.0
+    target_accel[grounded] = 0.0
 
     # Vertical: altitude target -> climb command -> first-order climb rate.
     alt_t = cmd.alt_target
@@ -273,36 +300,11 @@ def step(state: FleetState, cmd: FleetCommands, model: FleetModel, dt: float) ->
     rate = np.where(airborne, np.clip(rate, -yaw_rate_max, yaw_rate_max), 0.0)
     yaw = wrap_angle(state.yaw + rate * dt)
 
-    accel = (velocity_of(hz) - velocity_of(state.horizontal)) / dt
-    return FleetState(horizontal=hz, alt=alt, climb=climb, yaw=yaw, yaw_rate=rate, accel=accel)
-
-
-def stream_course_rate(
-    before: tuple[float, float] | None,
-    after: tuple[float, float] | None,
-    period_s: float,
-    limit_rps: float,
-) -> float:
-    """Turn rate of a stream of horizontal velocity setpoints (east, north) period_s apart,
-    capped at limit_rps; 0 when either is nearly still or they are not a stream."""
-    if before is None or after is None or period_s <= 0.0:
-        return 0.0
-    if math.hypot(*before) < 0.1 or math.hypot(*after) < 0.1:
-        return 0.0
-    turn = float(wrap_angle(math.atan2(after[1], after[0]) - math.atan2(before[1], before[0])))
-    return min(max(turn / period_s, -limit_rps), limit_rps)
-
-
-def turned_setpoint(
-    v_east: float, v_north: float, course_rate: float, age_s: float, period_s: float
-) -> tuple[float, float, float]:
-    """(v_east, v_north, course-rate feed-forward) of a turning setpoint stream age_s after its
-    last setpoint: until the next one is due its course is predicted on at the stream's rate,
-    and the rate is fed forward, so the vehicle's course does not lag behind the stream."""
-    if course_rate == 0.0 or age_s >= period_s:
-        return v_east, v_north, 0.0
-    c, s = math.cos(course_rate * age_s), math.sin(course_rate * age_s)
-    return c * v_east - s * v_north, s * v_east + c * v_north, course_rate
+    accel = (velocity_of(hz) - velocity) / dt
+    return FleetState(
+        horizontal=hz, alt=alt, climb=climb, yaw=yaw, yaw_rate=rate, accel=accel,
+        target_vel=target_vel, target_accel=target_accel,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

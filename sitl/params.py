@@ -4,8 +4,11 @@ Each autopilot personality has its own table (`ARDUPILOT`, `PX4`): names and uni
 autopilot where it has the same parameter (ArduPilot's WPNAV_SPEED in cm/s and GUID_TIMEOUT in s;
 PX4's MPC_XY_VEL_MAX in m/s, COM_OF_LOSS_T in s, MIS_TAKEOFF_ALT in m), so a client written
 against it reads and sets them unchanged; the model's own knobs carry the SIM_ prefix and SI
-units (degrees where the name says DEG) in both. Defaults of the flight envelope are the model's
-(`VehicleLimits`, `Gains`), not the autopilot's, so both personalities fly the same vehicle.
+units (degrees where the name says DEG) in both. The horizontal velocity loop is set by each
+autopilot's own parameters with that autopilot's defaults: ArduCopter's WPNAV_ACCEL, PSC_JERK_XY,
+ANGLE_MAX and WPNAV_SPEED (the loop fitted to the real firmware's responses); PX4's
+MPC_ACC_HOR_MAX, MPC_JERK_MAX, MPC_TILTMAX_AIR and MPC_XY_VEL_MAX (modelled with the same loop,
+not measured).
 A set outside the range, non-finite, or breaking a cross-check is refused: the value stays and
 PARAM_VALUE echoes it, which is how the protocol says no.
 """
@@ -50,6 +53,8 @@ class ParamTable:
     sysid: str
     speed_max: Knob
     accel_max: Knob
+    jerk_max: Knob
+    lean_max: Knob
     climb_max: Knob
     descent_max: Knob
     bytewise_integers: bool = False
@@ -68,31 +73,40 @@ class ParamTable:
         return next((s for s in self.specs if s.name == name), None)
 
 
-def _sim_specs(limits: VehicleLimits, gains: Gains) -> tuple[ParamSpec, ...]:
+def _sim_specs(gains: Gains) -> tuple[ParamSpec, ...]:
     """The model's own knobs, the same under every personality."""
     return (
-        ParamSpec("SIM_SPD_MIN", limits.speed_min_mps, 0, 20, "min horizontal speed, m/s"),
-        ParamSpec("SIM_LAT_ACC", limits.lateral_accel_max_mps2, 0.1, 50, "max lateral accel"),
-        ParamSpec(
-            "SIM_TURN_DEG", math.degrees(limits.turn_rate_max_rps), 1, 720, "max turn, deg/s"
-        ),
         ParamSpec(
             "SIM_YAW_DEG", math.degrees(gains.yaw_rate_max_rps), 1, 720, "max yaw rate, deg/s"
         ),
-        ParamSpec("SIM_TAU_SPD", gains.tau_speed_s, 0.05, 10, "speed loop time constant, s"),
-        ParamSpec("SIM_TAU_CRS", gains.tau_course_s, 0.05, 10, "course loop time constant, s"),
+        ParamSpec("SIM_TAU_TRK", gains.tau_track_s, 0.01, 2, "airframe behind its velocity "
+                  "target, s"),
         ParamSpec("SIM_TAU_ALT", gains.tau_alt_s, 0.05, 10, "altitude loop time constant, s"),
         ParamSpec("SIM_TAU_CLMB", gains.tau_climb_s, 0.05, 10, "climb-rate lag, s"),
         ParamSpec("SIM_TAU_YAW", gains.tau_yaw_s, 0.05, 10, "yaw loop time constant, s"),
-        ParamSpec("SIM_SNAP_SPD", gains.snap_speed_mps, 0.01, 5, "below it course jumps, m/s"),
-    )
+    )  # fmt: skip
 
 
-def _ardupilot(limits: VehicleLimits, gains: Gains) -> ParamTable:
+def _ardupilot(gains: Gains) -> ParamTable:
+    # ArduCopter 4.7's defaults and ranges (its parameter reference)
     specs = (
         ParamSpec("SYSID_THISMAV", 1, 1, 250, "MAVLink system id (read-only here)", True),
-        ParamSpec("WPNAV_SPEED", limits.speed_max_mps * 100, 20, 5000, "max speed, cm/s"),
-        ParamSpec("WPNAV_ACCEL", limits.accel_max_mps2 * 100, 50, 5000, "max accel, cm/s/s"),
+        ParamSpec("WPNAV_SPEED", 1000, 20, 5000, "max horizontal speed, cm/s"),
+        ParamSpec(
+            "WPNAV_ACCEL",
+            gains.accel_max_mps2 * 100,
+            50,
+            5000,
+            "horizontal acceleration of guided and auto flight, cm/s/s",
+        ),
+        ParamSpec("PSC_JERK_XY", gains.jerk_max_mps3, 1, 20, "horizontal jerk, m/s/s/s"),
+        ParamSpec(
+            "ANGLE_MAX",
+            round(math.degrees(gains.lean_max_rad) * 100),
+            1000,
+            8000,
+            "max lean angle, cdeg",
+        ),
         ParamSpec("WPNAV_SPEED_UP", gains.climb_max_mps * 100, 10, 1000, "climb rate, cm/s"),
         ParamSpec("WPNAV_SPEED_DN", gains.descent_max_mps * 100, 10, 500, "descent rate, cm/s"),
         ParamSpec("LAND_SPEED", 50, 30, 200, "final landing descent rate, cm/s"),
@@ -101,20 +115,23 @@ def _ardupilot(limits: VehicleLimits, gains: Gains) -> ParamTable:
         ParamSpec("DISARM_DELAY", 10, 0, 127, "auto-disarm after landed this long, s; 0 off"),
     )
     return ParamTable(
-        specs + _sim_specs(limits, gains), "SYSID_THISMAV",
-        Knob("WPNAV_SPEED", 0.01), Knob("WPNAV_ACCEL", 0.01),
-        Knob("WPNAV_SPEED_UP", 0.01), Knob("WPNAV_SPEED_DN", 0.01),
+        specs + _sim_specs(gains), "SYSID_THISMAV",
+        Knob("WPNAV_SPEED", 0.01), Knob("WPNAV_ACCEL", 0.01), Knob("PSC_JERK_XY"),
+        Knob("ANGLE_MAX", math.radians(0.01)), Knob("WPNAV_SPEED_UP", 0.01),
+        Knob("WPNAV_SPEED_DN", 0.01),
     )  # fmt: skip
 
 
-def _px4(limits: VehicleLimits, gains: Gains) -> ParamTable:
+def _px4(gains: Gains) -> ParamTable:
     # Values and ranges after PX4's parameter reference (commander, navigator, mc_pos_control);
     # COM_OBL_RC_ACT 6 (terminate) and 7 (disarm), and NAV_RCL_ACT's terminate and disarm, are
     # not emulated, so they are outside the ranges here.
     specs = (
         ParamSpec("MAV_SYS_ID", 1, 1, 250, "MAVLink system id (read-only here)", True, True),
-        ParamSpec("MPC_XY_VEL_MAX", limits.speed_max_mps, 0.2, 50, "max horizontal speed, m/s"),
-        ParamSpec("MPC_ACC_HOR", limits.accel_max_mps2, 0.5, 50, "max horizontal accel, m/s/s"),
+        ParamSpec("MPC_XY_VEL_MAX", 12.0, 0.2, 20, "max horizontal speed, m/s"),
+        ParamSpec("MPC_ACC_HOR_MAX", 5.0, 2, 15, "max horizontal accel, m/s/s"),
+        ParamSpec("MPC_JERK_MAX", 8.0, 0.5, 500, "max horizontal jerk, m/s/s/s"),
+        ParamSpec("MPC_TILTMAX_AIR", 45.0, 20, 89, "max tilt in the air, deg"),
         ParamSpec("MPC_Z_VEL_MAX_UP", gains.climb_max_mps, 0.1, 10, "max climb rate, m/s"),
         ParamSpec("MPC_Z_VEL_MAX_DN", gains.descent_max_mps, 0.1, 5, "max descent rate, m/s"),
         ParamSpec("MPC_TKO_SPEED", 1.5, 0.6, 5, "takeoff climb rate, m/s"),
@@ -132,14 +149,15 @@ def _px4(limits: VehicleLimits, gains: Gains) -> ParamTable:
         ParamSpec("COM_DISARM_PRFLT", 10.0, -1, 60, "auto-disarm if no takeoff, s; <= 0 off"),
     )  # fmt: skip
     return ParamTable(
-        specs + _sim_specs(limits, gains), "MAV_SYS_ID",
-        Knob("MPC_XY_VEL_MAX"), Knob("MPC_ACC_HOR"),
-        Knob("MPC_Z_VEL_MAX_UP"), Knob("MPC_Z_VEL_MAX_DN"), bytewise_integers=True,
+        specs + _sim_specs(gains), "MAV_SYS_ID",
+        Knob("MPC_XY_VEL_MAX"), Knob("MPC_ACC_HOR_MAX"), Knob("MPC_JERK_MAX"),
+        Knob("MPC_TILTMAX_AIR", math.radians(1.0)), Knob("MPC_Z_VEL_MAX_UP"),
+        Knob("MPC_Z_VEL_MAX_DN"), bytewise_integers=True,
     )  # fmt: skip
 
 
-ARDUPILOT: ParamTable = _ardupilot(VehicleLimits(), Gains())
-PX4: ParamTable = _px4(VehicleLimits(), Gains())
+ARDUPILOT: ParamTable = _ardupilot(Gains())
+PX4: ParamTable = _px4(Gains())
 SPECS: tuple[ParamSpec, ...] = ARDUPILOT.specs
 """ArduPilot's table, the default personality's."""
 
@@ -252,25 +270,22 @@ def _si(knob: Knob, v: Mapping[str, float]) -> float:
 
 
 def _limits_from(table: ParamTable, v: Mapping[str, float]) -> VehicleLimits:
+    """The SITL flies its velocity loop (`Gains`); of these limits it reads the speed."""
     accel = _si(table.accel_max, v)
     return VehicleLimits(
-        speed_min_mps=v["SIM_SPD_MIN"],
-        speed_max_mps=_si(table.speed_max, v),
-        accel_min_mps2=-accel,
-        accel_max_mps2=accel,
-        lateral_accel_max_mps2=v["SIM_LAT_ACC"],
-        turn_rate_max_rps=math.radians(v["SIM_TURN_DEG"]),
+        speed_max_mps=_si(table.speed_max, v), accel_min_mps2=-accel, accel_max_mps2=accel
     )
 
 
 def _gains_from(table: ParamTable, v: Mapping[str, float]) -> Gains:
     return Gains(
-        tau_speed_s=v["SIM_TAU_SPD"],
-        tau_course_s=v["SIM_TAU_CRS"],
+        accel_max_mps2=_si(table.accel_max, v),
+        jerk_max_mps3=_si(table.jerk_max, v),
+        lean_max_rad=_si(table.lean_max, v),
+        tau_track_s=v["SIM_TAU_TRK"],
         tau_alt_s=v["SIM_TAU_ALT"],
         tau_climb_s=v["SIM_TAU_CLMB"],
         tau_yaw_s=v["SIM_TAU_YAW"],
-        snap_speed_mps=v["SIM_SNAP_SPD"],
         climb_max_mps=_si(table.climb_max, v),
         descent_max_mps=_si(table.descent_max, v),
         yaw_rate_max_rps=math.radians(v["SIM_YAW_DEG"]),

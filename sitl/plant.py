@@ -105,15 +105,13 @@ class SetpointFleet:
         self.state.horizontal[:] = states
         self.state.alt[:] = altitude_m
         self.state.yaw[:] = states[:, 3]
+        self.state.target_vel[:] = velocity_of(states)
         self.commands = dynamics.FleetCommands.hold(n)
         self.commands.motors_on[:] = True
         self.commands.alt_target[:] = altitude_m
         self.now_s = 0.0
         # Already flying: each vehicle holds its initial velocity until its first setpoint.
         self._setpoints = velocity_of(states)
-        self._received_s = np.zeros(n)
-        self._period_s = np.zeros(n)
-        self._course_rate = np.zeros(n)
         self._pending: deque[tuple[float, FloatArray]] = deque()
 
     @property
@@ -146,25 +144,8 @@ class SetpointFleet:
         return trace
 
     def _receive(self, setpoints: FloatArray) -> None:
-        gap = self.now_s - self._received_s
-        for i, (ve, vn) in enumerate(setpoints):
-            period = float(gap[i]) if 0.0 < gap[i] <= 1.0 else 0.0
-            before = (float(self._setpoints[i, 0]), float(self._setpoints[i, 1]))
-            self._course_rate[i] = dynamics.stream_course_rate(
-                before, (float(ve), float(vn)), period, self.limits.turn_rate_max_rps
-            )
-            self._period_s[i] = period
         self._setpoints = setpoints
-        self._received_s[:] = self.now_s
 
     def _apply_stream(self) -> None:
-        cmd = self.commands
-        for i in range(len(self.state)):
-            ve, vn, ff = dynamics.turned_setpoint(
-                float(self._setpoints[i, 0]),
-                float(self._setpoints[i, 1]),
-                float(self._course_rate[i]),
-                self.now_s - float(self._received_s[i]),
-                float(self._period_s[i]),
-            )
-            cmd.vel_east[i], cmd.vel_north[i], cmd.course_rate_ff[i] = ve, vn, ff
+        self.commands.vel_east[:] = self._setpoints[:, 0]
+        self.commands.vel_north[:] = self._setpoints[:, 1]

@@ -14,6 +14,7 @@ from agent import frames
 from agent.bus import wire
 from agent.cli import CliError, build_parser, config_from_args, main
 from agent.decision import Guidance
+from agent.guidance.params import GuidanceParams
 from agent.guidance.setpoint import SetpointShaper, altitude_hold_climb_rate, state_after_delay
 from agent.loop import OverrideWatch, tick_phase_ms
 from agent.mavlink.codec import dialect
@@ -29,6 +30,13 @@ from agent.mavlink.modes import Autopilot, FlightMode, custom_mode, set_mode_par
 from agent.mission import MissionSpec
 from agent.peers import PeerTable
 from agent.scenario import Scenario
+from agent.vehicle import (
+    DEFAULT_RESPONSE,
+    TRACKING_LAG_S,
+    field_gain_scale,
+    response_from_params,
+    tuned_for,
+)
 from tests.support.scenarios import ORIGIN, S1_N3
 
 
@@ -230,19 +238,31 @@ def test_cli_builds_config() -> None:
     assert config_from_args(build_parser().parse_args(args_base[:4])).wait_go  # bus mission
 
 
-def test_shaper_with_lag_integrates_on_its_own_setpoints_and_rebases_on_drift() -> None:
-    shaper = SetpointShaper(dt=0.2, speed_max=10.0, lag_s=0.5, accel_max=10.0)
-    assert shaper.rebase_error_mps == pytest.approx(6.5)
-    # The vehicle (still at 5 m/s) lags; the setpoint keeps the acceleration the plan asked for.
+def test_shaper_with_lag_integrates_on_its_own_setpoints_within_the_vehicles_lead() -> None:
+    shaper = SetpointShaper(dt=0.2, speed_max=10.0, lag_s=0.5, accel_max=2.5)
+    assert shaper.lead_max_mps == pytest.approx(1.25)
+    # The vehicle (still at 5 m/s) lags; the setpoint keeps the acceleration the plan asked for
+    # until it leads the vehicle by what the vehicle's loop can follow, then no further.
     speeds = []
-    for _ in range(3):
+    for _ in range(5):
         speeds.append(shaper(shaper.base(np.array([5.0, 0.0])), np.array([2.0, 0.0]))[0])
-    assert speeds == pytest.approx([5.4, 5.8, 6.2])
-    # Farther apart than the lag explains: start again from the measurement.
+    assert speeds == pytest.approx([5.4, 5.8, 6.2, 6.25, 6.25])
+    assert shaper.pulled_back == 2
+    # A vehicle far off the setpoint pulls it back to within the lead, in its own direction.
     base = shaper.base(np.array([0.0, -3.0]))
-    assert base == pytest.approx([0.0, -3.0]) and shaper.rebases == 1
+    assert np.linalg.norm(base - [0.0, -3.0]) == pytest.approx(1.25)
+    assert base[0] > 0.0 and base[1] > -3.0
     shaper.reset()
     assert shaper.base(np.array([1.0, 1.0])) == pytest.approx([1.0, 1.0])
+
+
+def test_shaper_never_leads_the_measured_velocity_by_more_than_the_vehicle_follows() -> None:
+    rng = np.random.default_rng(4)
+    shaper = SetpointShaper(dt=0.2, speed_max=10.0, lag_s=0.7, accel_max=2.5)
+    for _ in range(200):
+        measured = rng.uniform(-8.0, 8.0, 2)
+        ve, vn = shaper(shaper.base(measured), rng.uniform(-10.0, 10.0, 2))
+        assert np.linalg.norm(np.array([ve, vn]) - measured) <= 1.75 + 1e-9
 
 
 def test_tick_phases_spread_over_the_period() -> None:
@@ -274,3 +294,52 @@ def test_cli_vehicle_response_defaults_leave_the_missions_values() -> None:
     assert tuned.velocity_lag_s == pytest.approx(0.4) and tuned.actuation_delay_s == 0.0
     ideal = config_from_args(build_parser().parse_args([*base, "--velocity-lag", "0"]))
     assert ideal.velocity_lag_s == 0.0  # 0 is a value (an ideal vehicle), not "not given"
+
+
+def test_vehicle_response_from_the_autopilots_parameters_tunes_the_guidance() -> None:
+    stock = response_from_params(
+        False,
+        {"WPNAV_ACCEL": 250.0, "PSC_JERK_XY": 5.0, "ANGLE_MAX": 3000.0, "WPNAV_SPEED": 1000.0},
+    )
+    assert stock is not None
+    assert stock.lag_s == pytest.approx(0.5 + TRACKING_LAG_S)
+    params = tuned_for(GuidanceParams(), stock)
+    assert params.velocity_lag_s == pytest.approx(0.7)
+    assert (params.accel_tangential_max_mps2, params.accel_tangential_min_mps2) == (2.5, -2.5)
+    assert (params.accel_normal_max_mps2, params.accel_normal_min_mps2) == (2.5, -2.5)
+    assert params.speed_max_mps == pytest.approx(10.0)
+    base = GuidanceParams()
+    assert params.k_repulsive == pytest.approx(base.k_repulsive / 2.0)  # 0.7 s lag: half gains
+    assert params.k_attractive == pytest.approx(base.k_attractive / 2.0)
+    assert field_gain_scale(0.0) == 1.0 and field_gain_scale(1.4) == pytest.approx(1.0 / 3.0)
+    # A lean limit below the shaping's acceleration caps what the vehicle makes.
+    steep = response_from_params(
+        False,
+        {"WPNAV_ACCEL": 1000.0, "PSC_JERK_XY": 20.0, "ANGLE_MAX": 3000.0, "WPNAV_SPEED": 600.0},
+    )
+    assert steep is not None
+    assert steep.accel_limit_mps2 == pytest.approx(9.80665 * math.tan(math.radians(30.0)))
+    tuned = tuned_for(GuidanceParams(), steep)
+    assert tuned.speed_max_mps == pytest.approx(6.0)
+    assert tuned.accel_tangential_max_mps2 == pytest.approx(steep.accel_limit_mps2)
+    # PX4's names and units.
+    px4 = response_from_params(
+        True,
+        {
+            "MPC_ACC_HOR_MAX": 5.0,
+            "MPC_JERK_MAX": 8.0,
+            "MPC_TILTMAX_AIR": 45.0,
+            "MPC_XY_VEL_MAX": 12.0,
+        },
+    )
+    assert px4 is not None and px4.lag_s == pytest.approx(5.0 / 8.0 + TRACKING_LAG_S)
+    # Missing or absurd: no response (the agent then warns and assumes the defaults).
+    assert response_from_params(False, {"WPNAV_ACCEL": 250.0}) is None
+    assert (
+        response_from_params(
+            False,
+            {"WPNAV_ACCEL": 0.0, "PSC_JERK_XY": 5.0, "ANGLE_MAX": 3000.0, "WPNAV_SPEED": 1000.0},
+        )
+        is None
+    )
+    assert DEFAULT_RESPONSE.accel_limit_mps2 == pytest.approx(2.5)

@@ -11,10 +11,11 @@ from pathlib import Path
 import pytest
 
 from agent import frames
-from agent.mavlink.codec import Message
+from agent.mavlink.codec import Message, dialect
 from agent.mavlink.link import LinkError, MavlinkLink
 from agent.mavlink.messages import own_state
 from agent.mavlink.modes import Autopilot, FlightMode, custom_mode
+from agent.vehicle import ARDUCOPTER_PARAMS, response_from_params
 from sitl.process import FleetProcess
 from tests.support.fleet import placed_fleet_args
 from tests.support.scenarios import ORIGIN
@@ -118,7 +119,7 @@ def test_guided_is_retried_until_the_ekf_is_ready_then_flies_the_right_way(
     assert moved.heading == pytest.approx(0.0, abs=0.1)  # course east
     assert yaw0 is not None and link.yaw is not None
     assert frames.wrap_pi(link.yaw - yaw0) < -0.5  # CCW psi rate = yaw decreasing (NED)
-    fly(link, 0.0, 4.0, 0.0, 3.0)
+    fly(link, 0.0, 4.0, 0.0, 4.0)  # a 90 degree turn at 4 m/s: about 2.5 s at 2.5 m/s^2
     north = own_state(link.fix, link.yaw, ORIGIN)
     assert north.y - moved.y > 6.0
     assert north.up == pytest.approx(10.0, abs=0.5)  # altitude held with vz = 0
@@ -177,3 +178,28 @@ def test_px4_path_hold_arm_takeoff_offboard_and_the_abort_modes(tmp_path: Path) 
             assert link.heartbeat.custom_mode == custom_mode(Autopilot.PX4, mode)
         link.wait(lambda: link.heartbeat is not None and not link.heartbeat.armed, 20.0,
                   "disarmed after landing", lambda: None)  # fmt: skip
+
+
+def test_the_agent_reads_its_vehicles_velocity_loop_and_a_changed_parameter(
+    link: MavlinkLink,
+) -> None:
+    """The parameters the agent derives its MPC's vehicle model from, read from the SITL's
+    ArduCopter over the parameter protocol: its stock values, then a ground station's change."""
+    link.wait_heartbeat(10.0)
+    values = link.read_params(ARDUCOPTER_PARAMS, 5.0)
+    assert values == {"WPNAV_ACCEL": 250.0, "PSC_JERK_XY": 5.0, "ANGLE_MAX": 3000.0,
+                      "WPNAV_SPEED": 1000.0}  # fmt: skip
+    stock = response_from_params(False, values)
+    assert stock is not None and stock.source == "ArduCopter parameters"
+    assert (stock.accel_limit_mps2, stock.lag_s) == pytest.approx((2.5, 0.7))
+    link.send(
+        dialect.MAVLink_param_set_message(
+            1, 1, b"WPNAV_ACCEL", 500.0, dialect.MAV_PARAM_TYPE_REAL32
+        )
+    )
+    link.wait(
+        lambda: link.param_values.get("WPNAV_ACCEL") == 500.0, 5.0, "PARAM_VALUE", lambda: None
+    )
+    brisk = response_from_params(False, link.read_params(ARDUCOPTER_PARAMS, 5.0))
+    assert brisk is not None and brisk.accel_limit_mps2 == pytest.approx(5.0)
+    assert link.read_params(("NO_SUCH_PARAM",), 1.5) == {}  # answered by silence, bounded

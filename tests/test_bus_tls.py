@@ -209,8 +209,12 @@ def test_access_control_grants_each_member_its_own_keys(tmp_path: Path) -> None:
     }
     assert ingress_puts == {
         "gcs": ["meshswarm/*/command", "meshswarm/*/mission"],
-        "agent-1": ["meshswarm/*/uav/1/diag", "meshswarm/*/uav/1/state"],
-        "agent-12": ["meshswarm/*/uav/12/diag", "meshswarm/*/uav/12/state"],
+        "agent-1": [
+            "meshswarm/*/uav/1/diag", "meshswarm/*/uav/1/state", "meshswarm/*/uav/1/vehicle"
+        ],
+        "agent-12": [
+            "meshswarm/*/uav/12/diag", "meshswarm/*/uav/12/state", "meshswarm/*/uav/12/vehicle"
+        ],
         "agent-0": [], "agent-01": [], "agent-251": [], "observer": [],
     }  # fmt: skip
     assert member_publications("GCS") == member_publications("agent-x") == ()

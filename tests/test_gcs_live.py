@@ -366,6 +366,14 @@ def test_live_run_arrives_after_the_handshake_and_its_recording_agrees_with_its_
     assert code == EXIT_OK, summary
     assert summary["outcome"] == "arrived" and summary["arrived"]
     assert result["aggregate"]["runs"] == 1 and result["aggregate"]["all_arrived"]
+    # Every agent read its vehicle (the SITL's stock ArduCopter) and flew its MPC by it.
+    models = summary["vehicle_models"]
+    assert sorted(models) == ["1", "2", "3"]
+    for model in models.values():
+        assert model["source"] == "ArduCopter parameters"
+        assert model["read"] == {"WPNAV_ACCEL": 250.0, "PSC_JERK_XY": 5.0, "ANGLE_MAX": 3000.0,
+                                 "WPNAV_SPEED": 1000.0}  # fmt: skip
+        assert model["accel_max_mps2"] == 2.5 and model["lag_s"] == pytest.approx(0.7)
 
     run = load_run(out / "run.rrd")
     verify_recording(out / "run.rrd")  # the viewer's own loader takes all of it, blueprint too
@@ -603,9 +611,14 @@ def test_attached_vehicles_fly_to_arrival_and_are_left_holding(tmp_path: Path) -
                 client.hello()
                 beat = client.wait_type("HEARTBEAT", 10.0, lambda m, k=k: m.get_srcSystem() == k)
                 assert beat.custom_mode == 4 and beat.base_mode & dialect.MAV_MODE_FLAG_SAFETY_ARMED
+                # Held at the point where the hold found it: braked from cruise at 2.5 m/s^2,
+                # back at the point and still within about 10 s (stock ArduCopter's loop).
+                first = client.wait_type("GLOBAL_POSITION_INT", 10.0, lambda m: True)
                 rest = client.wait_type(
-                    "GLOBAL_POSITION_INT", 20.0, lambda m: math.hypot(m.vx, m.vy) < 30
-                )
+                    "GLOBAL_POSITION_INT", 30.0,
+                    lambda m, t=first.time_boot_ms: m.time_boot_ms >= t + 10_000
+                    and math.hypot(m.vx, m.vy) < 30,
+                )  # fmt: skip
                 later = client.wait_type(
                     "GLOBAL_POSITION_INT", 20.0,
                     lambda m, t=rest.time_boot_ms: m.time_boot_ms >= t + 3000,

@@ -4,7 +4,6 @@ velocity setpoints (sitl.plant), and a scenario flown on it."""
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -26,25 +25,35 @@ def test_setpoint_fleet_follows_its_setpoints_after_the_delay() -> None:
     # Not yet in effect: the hovering vehicle has not moved, the other flies on as it was.
     assert fleet.horizontal[0, 2] == pytest.approx(0.0, abs=1e-9)
     assert fleet.horizontal[1, 1] == pytest.approx(0.8, abs=1e-6)
-    fleet.advance(0.5)  # one speed time constant after it took effect
-    tau = Gains().tau_speed_s
-    assert fleet.horizontal[0, 2] == pytest.approx(5.0 * (1 - math.exp(-0.5 / tau)), abs=0.2)
-    fleet.advance(3.0)
+    fleet.advance(1.0)  # an acceleration-limited ramp: no faster than WPNAV_ACCEL allows
+    accel = Gains().accel_max_mps2
+    assert 0.3 * accel < fleet.horizontal[0, 2] < 1.0 * accel
+    fleet.advance(4.0)
     np.testing.assert_allclose(fleet.velocities(), [[5.0, 0.0], [0.0, 4.0]], atol=0.05)
     np.testing.assert_allclose(fleet.state.alt, 20.0)
 
 
 def test_setpoint_behind_brakes_before_turning() -> None:
     """A multicopter's velocity loop: a setpoint behind slows the vehicle, it does not speed up
-    along the course it is leaving."""
+    along the course it is leaving. The loop is Cartesian, so it decelerates through zero along
+    the line (no turn around), at no more than WPNAV_ACCEL, and ends up going the new way."""
     fleet = SetpointFleet(np.array([[0.0, 0.0, 5.0, 0.0]]), VehicleLimits(), 20.0)
-    speeds = []
-    for _ in range(10):
+    accel = Gains().accel_max_mps2
+    velocities = [fleet.velocities()[0]]
+    for _ in range(35):  # 7 s: the 10 m/s change takes 10 / accel = 4 s plus the approach
         fleet.command(np.array([[-5.0, 0.0]]))
         fleet.advance(0.2)
-        speeds.append(fleet.horizontal[0, 2])
-    assert max(speeds[:3]) < 5.0
-    assert fleet.velocities()[0, 0] < -1.0  # and then it goes the new way
+        velocities.append(fleet.velocities()[0])
+    east, north = np.array(velocities).T
+    np.testing.assert_allclose(north, 0.0, atol=1e-9)  # along the line throughout
+    assert (np.diff(east) < 0.0).all()  # the speed first drops: never up along the old course
+    assert (np.abs(np.diff(east)) <= accel * 0.2 + 1e-9).all()
+    # Through zero no sooner than WPNAV_ACCEL allows, and not much later (the jerk-limited
+    # start and the airframe's lag add about 0.5 s).
+    stopped = 0.2 * int(np.argmax(east < 0.0))
+    assert 5.0 / accel <= stopped <= 5.0 / accel + 0.8
+    assert fleet.horizontal[0, 3] == pytest.approx(math.pi)  # then it goes the new way
+    assert east[-1] == pytest.approx(-5.0, abs=0.01)
 
 
 def test_sim_options_refuse_a_bad_vehicle_or_delay() -> None:
@@ -54,14 +63,11 @@ def test_sim_options_refuse_a_bad_vehicle_or_delay() -> None:
 
 @pytest.mark.slow
 def test_lagging_vehicle_flies_s1_n3_safely_with_the_lag_in_the_mpc() -> None:
-    """Seed 2 of s1_n3 on the SITL's vehicle with 0.2 s of actuation delay (a live run at 5x):
-    the MPC that models the velocity lag keeps every vehicle out of the obstacles."""
+    """Seed 2 of s1_n3 on the SITL's ArduCopter with 0.2 s of actuation delay (a live run at
+    5x), the guidance knowing it: the MPC flying the vehicle's own velocity loop keeps every
+    vehicle out of the obstacles and the swarm arrives."""
     scenario = load_scenario(S1_N3)
-    scenario = replace(
-        scenario,
-        params=replace(scenario.params, velocity_lag_s=Gains().tau_speed_s),
-        sim=replace(scenario.sim, vehicle="sitl", actuation_delay_s=0.2),
-    )
+    scenario = on_sitl_vehicle(scenario, 0.2, compensate_delay=True)
     summary = simulate(scenario, 2).summary
     assert summary["arrived"]
     assert summary["collisions_uav"] == 0 and summary["collisions_obstacle"] == 0
@@ -69,16 +75,16 @@ def test_lagging_vehicle_flies_s1_n3_safely_with_the_lag_in_the_mpc() -> None:
 
 
 @pytest.mark.slow
-def test_predicting_over_the_actuation_delay_keeps_a_slow_link_out_of_the_obstacles() -> None:
+def test_predicting_over_the_actuation_delay_keeps_a_slow_link_further_from_the_obstacles() -> None:
     """Seed 1 of s1_n3 with 0.4 s from measurement to setpoint (two periods: a slow radio
-    link): guidance on the measured state touches an obstacle; guidance that starts from the
-    state predicted over the delay (actuation_delay_s) clears it by a margin."""
+    link): guidance that starts from the state predicted over the delay (actuation_delay_s)
+    keeps more clearance and needs the slack less than guidance on the measured state."""
     scenario = load_scenario(S1_N3)
-    late = simulate(on_sitl_vehicle(scenario, Gains().tau_speed_s, 0.4), 1).summary
-    assert late["collisions_obstacle"] > 0
-    compensated = on_sitl_vehicle(scenario, Gains().tau_speed_s, 0.4, compensate_delay=True)
+    late = simulate(on_sitl_vehicle(scenario, 0.4), 1).summary
+    compensated = on_sitl_vehicle(scenario, 0.4, compensate_delay=True)
     assert compensated.params.actuation_delay_s == 0.4
     summary = simulate(compensated, 1).summary
     assert summary["arrived"]
     assert summary["collisions_uav"] == 0 and summary["collisions_obstacle"] == 0
-    assert summary["min_obstacle_clearance_m"] > 0.5
+    assert summary["min_obstacle_clearance_m"] > late["min_obstacle_clearance_m"] + 0.2
+    assert summary["qp_slack_ticks"] < late["qp_slack_ticks"]

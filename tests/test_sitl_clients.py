@@ -20,6 +20,7 @@ from typing import Any
 import pytest
 
 from agent.mavlink.codec import dialect
+from sitl.params import ARDUPILOT
 from sitl.process import FleetProcess
 from tests.support.fleet import fleet_args
 from tests.support.mavlink import UdpClient
@@ -101,7 +102,8 @@ def mavproxy(fleet: FleetProcess, k: int, workdir: Path, daemon: bool) -> Iterat
     mp = MavProxy(fleet.addresses[k][1], workdir, daemon=daemon)
     try:
         mp.wait_line(f"online system {k}")
-        mp.wait_line("Received 19 parameters")  # FTP refused at once, then PARAM_REQUEST_LIST
+        # FTP refused at once, then PARAM_REQUEST_LIST: the whole ArduPilot table
+        mp.wait_line(f"Received {len(ARDUPILOT.specs)} parameters")
         yield mp
         assert not any("fence breach" in line for line in mp.output)
     finally:

@@ -118,9 +118,11 @@ def test_offboard_is_refused_without_a_setpoint_stream_and_accepted_with_one() -
 
 
 def test_offboard_flies_velocity_and_yaw_rate_as_guided_does() -> None:
-    """The same setpoint stream gives the same flight in PX4 OFFBOARD and ArduPilot GUIDED."""
-    px4, ardupilot = px4_sim(), Sim()
-    px4.run(0.5)
+    """The same setpoint stream gives the same flight in PX4 OFFBOARD and ArduPilot GUIDED when
+    PX4's velocity loop has ArduCopter's limits (the same loop; PX4's stock ones are faster)."""
+    px4 = px4_sim_with(MPC_ACC_HOR_MAX=2.5, MPC_JERK_MAX=5.0, MPC_TILTMAX_AIR=30.0)
+    ardupilot = Sim()
+    assert vars(px4.core.model.gains(0)) == pytest.approx(vars(ardupilot.core.model.gains(0)))
     take_off(px4, 10.0)
     enter_offboard(px4)
     ardupilot.fly(10.0)
@@ -295,7 +297,7 @@ def test_rtl_returns_home_and_lands() -> None:
     sim = px4_sim_with(RTL_RETURN_ALT=15.0)
     take_off(sim, 5.0)
     enter_offboard(sim)
-    hover(sim, 4.0, vx=4.0, vy=3.0)
+    hover(sim, 5.0, vx=4.0, vy=3.0)  # 5 m/s less the ~1.2 s its step loses: 19 m out
     away = sim.snap()
     assert math.hypot(away.east, away.north) > 15.0
     assert sim.ack(C.MAV_CMD_NAV_RETURN_TO_LAUNCH) == ACCEPTED
@@ -353,14 +355,16 @@ def test_hostile_messages_cause_no_fault_and_it_still_flies() -> None:
     assert np.isfinite(sim.core.state.horizontal).all() and np.isfinite(sim.core.state.alt).all()
     assert vehicle(sim).counters["setpoint_unsupported"] > 50
     # Put back what the fuzz may legally have changed, then fly again from the ground.
-    for name, value in {"SIM_SPD_MIN": 0.0, "SIM_TAU_SPD": 0.5, "COM_OF_LOSS_T": 1.0}.items():
+    for name, value in {"MPC_ACC_HOR_MAX": 5.0, "SIM_TAU_TRK": 0.2, "COM_OF_LOSS_T": 1.0}.items():
         sim.send(C.MAVLink_param_set_message(1, 1, name.encode(), value, 9))
     assert set_mode(sim, MAIN_AUTO, SUB_LOITER) == ACCEPTED
     sim.ack(C.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
     sim.run(5.0)
     take_off(sim, 5.0)
     enter_offboard(sim)
-    hover(sim, 2.0, vx=2.0)
+    # PX4's stock loop (MPC_ACC_HOR_MAX 5, MPC_JERK_MAX 8: a 0.625 s final approach) is within
+    # 0.05 m/s of a 2 m/s step by about 4.2 s.
+    hover(sim, 5.0, vx=2.0)
     assert sim.last("LOCAL_POSITION_NED").vx == pytest.approx(2.0, abs=0.05)
 
 
@@ -439,7 +443,9 @@ async def _fly_px4_with_mavsdk(port: int) -> list[str]:
         await action.arm()
         await action.takeoff()
         await first(telemetry.subscribe_position(), lambda p: p.relative_altitude_m > 4.7)
-        modes.append(await mode_name())
+        # The takeoff ends a little higher (within 0.1 m of 5 m): wait for the mode it ends in.
+        after = await first(telemetry.subscribe_flight_mode(), lambda m: m.name != "TAKEOFF")
+        modes.append(str(after.name))
         await offboard.set_velocity_ned(VelocityNedYaw(2.0, -1.0, 0.0, 0.0))
         await offboard.start()
         await first(

@@ -57,7 +57,7 @@ def test_takeoff_guided_velocity_moves_north_east_and_yaws_clockwise(sim: Sim) -
     assert sim.last("HEARTBEAT").base_mode & dialect.MAV_MODE_FLAG_SAFETY_ARMED
     start = sim.snap()
     yaw0 = sim.last("ATTITUDE").yaw
-    for _ in range(10):  # 2 s of north + east at 5 Hz, turning clockwise at 0.3 rad/s
+    for _ in range(20):  # 4 s of north + east at 5 Hz, turning clockwise at 0.3 rad/s
         sim.setpoint(MASK_VEL_YAWRATE, vx=3.0, vy=2.0, yaw_rate=0.3)
         sim.run(0.2)
     sim.run(0.1)
@@ -68,18 +68,25 @@ def test_takeoff_guided_velocity_moves_north_east_and_yaws_clockwise(sim: Sim) -
     assert lp.z == pytest.approx(-10.0, abs=0.1)  # altitude held
     att = sim.last("ATTITUDE")
     assert att.yawspeed == pytest.approx(0.3, abs=1e-6)
-    assert frames.wrap_pi(att.yaw - yaw0) == pytest.approx(0.3 * 2.1, abs=0.1)  # clockwise
+    assert frames.wrap_pi(att.yaw - yaw0) == pytest.approx(0.3 * 4.1, abs=0.1)  # clockwise
     target = sim.last("POSITION_TARGET_LOCAL_NED")
     assert (target.vx, target.vy, target.type_mask) == (3.0, 2.0, MASK_VEL_YAWRATE)
 
 
 def test_guided_velocity_stops_three_seconds_after_last_setpoint(sim: Sim) -> None:
     sim.fly()
-    sim.setpoint(MASK_VEL_YAW, vx=4.0, yaw=0.0)
-    sim.run(2.9)
+    # A 4 m/s step settles in about 4.5 s (WPNAV_ACCEL 2.5 m/s/s, then 0.5 s = accel / jerk to
+    # 0.1 %): longer than GUID_TIMEOUT, so it is streamed; the last setpoint goes 0.2 s before.
+    sim.stream(MASK_VEL_YAW, 5.0, vx=4.0, yaw=0.0)
+    sim.run(2.7)  # 2.9 s after the last setpoint: still flying it
     assert sim.snap().speed == pytest.approx(4.0, abs=0.05)
+    assert sim.core.vehicles[0].counters["guided_timeouts"] == 0
     sim.run(0.2)  # past GUID_TIMEOUT = 3 s: stop and hold
-    sim.run(3.0)
+    assert sim.core.vehicles[0].counters["guided_timeouts"] == 1
+    sim.run(1.0)  # braking, at no more than WPNAV_ACCEL over the at most 1.1 s since
+    accel = sim.core.model.gains(0).accel_max_mps2
+    assert 4.0 - accel * 1.1 < sim.snap().speed < 4.0
+    sim.run(3.5)  # the stop from 4 m/s settles like the step did
     assert sim.snap().speed < 0.1
     assert sim.core.vehicles[0].counters["guided_timeouts"] == 1
     assert sim.core.vehicles[0].mode == Mode.GUIDED
@@ -100,10 +107,10 @@ def test_body_frame_velocity_is_rotated_by_yaw(sim: Sim) -> None:
     sim.setpoint(MASK_VEL_YAW, vx=0.0, vy=0.0, yaw=math.pi / 2)  # face east
     sim.run(4.0)
     assert sim.last("ATTITUDE").yaw == pytest.approx(math.pi / 2, abs=0.02)
-    sim.setpoint(MASK_VEL_YAWRATE, frame=dialect.MAV_FRAME_BODY_NED, vx=2.0)  # forward
-    sim.run(2.0)
+    # Forward at 2 m/s, streamed for the 4 s a 2 m/s step takes to settle (0.1 %).
+    sim.stream(MASK_VEL_YAWRATE, 4.0, frame=dialect.MAV_FRAME_BODY_NED, vx=2.0)
     lp = sim.last("LOCAL_POSITION_NED")
-    assert lp.vy == pytest.approx(2.0, abs=0.1) and abs(lp.vx) < 0.1  # forward is east now
+    assert lp.vy == pytest.approx(2.0, abs=0.02) and abs(lp.vx) < 0.02  # forward is east now
 
 
 def test_position_setpoint_flies_there(sim: Sim) -> None:
@@ -242,6 +249,34 @@ def test_parameter_protocol(sim: Sim) -> None:
     assert [v.param_index for v in values] == list(range(len(values)))
     names = {v.param_id: v.param_value for v in values}
     assert names["WPNAV_SPEED"] == 1000.0 and names["GUID_TIMEOUT"] == 3.0
+    # The horizontal velocity loop is ArduCopter's, with its stock parameters.
+    assert names["WPNAV_ACCEL"] == 250.0 and names["PSC_JERK_XY"] == 5.0
+    assert names["ANGLE_MAX"] == 3000.0 and names["SIM_TAU_TRK"] == pytest.approx(0.2)
+    gone = {"SIM_TAU_SPD", "SIM_TAU_CRS", "SIM_SNAP_SPD", "SIM_SPD_MIN", "SIM_LAT_ACC"}
+    assert not (gone | {"SIM_TURN_DEG"}) & names.keys()
+    for name, value, gain, si in (
+        ("WPNAV_ACCEL", 400.0, "accel_max_mps2", 4.0),
+        ("PSC_JERK_XY", 8.0, "jerk_max_mps3", 8.0),
+        ("ANGLE_MAX", 4500.0, "lean_max_rad", math.radians(45.0)),
+        ("SIM_TAU_TRK", 0.3, "tau_track_s", 0.3),
+    ):
+        ok = sim.send(dialect.MAVLink_param_set_message(1, 1, name.encode(), value, 9))
+        assert ok[0].param_value == pytest.approx(value)
+        assert getattr(sim.core.model.gains(0), gain) == pytest.approx(si)
+    for name, bad, kept in (  # outside the table's range: refused, the value set above kept
+        ("WPNAV_ACCEL", 40.0, 400.0),
+        ("PSC_JERK_XY", 0.5, 8.0),
+        ("PSC_JERK_XY", 25.0, 8.0),
+        ("ANGLE_MAX", 500.0, 4500.0),
+        ("ANGLE_MAX", 9000.0, 4500.0),
+        ("SIM_TAU_TRK", 0.0, 0.3),
+    ):
+        refused = sim.send(dialect.MAVLink_param_set_message(1, 1, name.encode(), bad, 9))
+        assert refused[0].param_value == pytest.approx(kept)
+    stock = {"WPNAV_ACCEL": 250.0, "PSC_JERK_XY": 5.0, "ANGLE_MAX": 3000.0, "SIM_TAU_TRK": 0.2}
+    for name, value in stock.items():
+        sim.send(dialect.MAVLink_param_set_message(1, 1, name.encode(), value, 9))
+    assert vars(sim.core.model.gains(0)) == pytest.approx(vars(dynamics.Gains()))  # float32
     by_name = sim.send(dialect.MAVLink_param_request_read_message(1, 1, b"WPNAV_SPEED", -1))
     by_index = sim.send(
         dialect.MAVLink_param_request_read_message(1, 1, b"", by_name[0].param_index)
@@ -257,9 +292,13 @@ def test_parameter_protocol(sim: Sim) -> None:
     assert refused[0].param_value == 1.0
     assert sim.core.model.limits(0).speed_max_mps == pytest.approx(3.0)
     sim.fly()
-    sim.setpoint(MASK_VEL_YAW, vx=8.0)
-    sim.run(2.0)
+    top = 0.0
+    for _ in range(25):  # 5 s: a 3 m/s step is within 0.01 m/s of it by about 4 s
+        sim.setpoint(MASK_VEL_YAW, vx=8.0)
+        sim.run(0.2)
+        top = max(top, sim.snap().speed)
     assert sim.snap().speed == pytest.approx(3.0, abs=0.01)  # the new speed limit holds
+    assert top <= 3.0 + 1e-9
 
 
 def test_message_interval_and_data_streams(sim: Sim) -> None:
@@ -502,56 +541,83 @@ def test_hostile_messages_cause_no_fault_and_it_still_flies() -> None:
     assert np.isfinite(sim.core.state.horizontal).all() and np.isfinite(sim.core.state.alt).all()
     assert sim.core.vehicles[0].counters["setpoint_unsupported"] > 100
     # Put back what the fuzz may legally have changed, then fly again.
-    for name, value in {"SIM_SPD_MIN": 0.0, "SIM_TAU_SPD": 0.5, "GUID_TIMEOUT": 3.0}.items():
+    # (hostile_message sets WPNAV_SPEED, GUID_TIMEOUT, PSC_JERK_XY and SIM_TAU_TRK by name)
+    stock = {"WPNAV_SPEED": 1000.0, "GUID_TIMEOUT": 3.0, "PSC_JERK_XY": 5.0, "SIM_TAU_TRK": 0.2}
+    for name, value in stock.items():
         sim.send(dialect.MAVLink_param_set_message(1, 1, name.encode(), value, 9))
+    assert vars(sim.core.model.gains(0)) == pytest.approx(vars(dynamics.Gains()))  # float32
     sim.ack(dialect.MAV_CMD_DO_SET_MODE, 1, int(Mode.STABILIZE))
     sim.ack(dialect.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
     sim.run(5.0)
     sim.fly(5.0)
-    sim.setpoint(MASK_VEL_YAW, vx=2.0)
-    sim.run(2.0)
+    sim.stream(MASK_VEL_YAW, 4.0, vx=2.0)  # a 2 m/s step is within 1 % by 2.9 s
     assert sim.last("LOCAL_POSITION_NED").vx == pytest.approx(2.0, abs=0.05)
 
 
 def test_attitude_tilts_into_the_acceleration(sim: Sim) -> None:
     sim.fly()
-    sim.setpoint(MASK_VEL_YAW, vx=5.0, yaw=0.0)  # accelerate north while facing north
-    sim.run(0.3)
+    sim.telemetry[0].clear()
+    gains = sim.core.model.gains(0)
+    # A 5 m/s step: the jerk-limited ramp (PSC_JERK_XY) reaches WPNAV_ACCEL after 0.5 s, the
+    # airframe 0.2 s behind, so a second in it leans by atan(accel / g) (0.25 rad).
+    full_lean = math.atan(gains.accel_max_mps2 / dynamics.GRAVITY_MPS2)
+    sim.stream(MASK_VEL_YAW, 1.0, vx=5.0, yaw=0.0)  # accelerate north while facing north
     att = sim.last("ATTITUDE")
-    assert att.pitch < -0.1 and abs(att.roll) < 0.01  # nose down
-    sim.setpoint(MASK_VEL_YAW, vx=5.0, yaw=-math.pi / 2)  # face west, fly north: north is right
-    sim.run(3.0)
-    sim.setpoint(MASK_VEL_YAW, vx=0.0, yaw=-math.pi / 2)  # brake
-    sim.run(0.2)
+    assert att.pitch == pytest.approx(-full_lean, abs=0.01) and abs(att.roll) < 1e-3  # nose down
+    # Face west, fly north (north is right); settled after the rest of the step's 4.5 s.
+    sim.stream(MASK_VEL_YAW, 4.0, vx=5.0, yaw=-math.pi / 2)
     att = sim.last("ATTITUDE")
-    assert att.roll < -0.1  # decelerating = accelerating south = to the left: left wing down
+    assert abs(att.roll) < 0.005 and abs(att.pitch) < 0.005  # steady: level
+    sim.stream(MASK_VEL_YAW, 1.2, vx=0.0, yaw=-math.pi / 2)  # brake, still at 3 m/s
+    att = sim.last("ATTITUDE")
+    # Decelerating = accelerating south = to the left: left wing down, by as much as it may.
+    assert att.roll == pytest.approx(-full_lean, abs=0.01) and abs(att.pitch) < 1e-3
+    # Never more than WPNAV_ACCEL: the lean cap (ANGLE_MAX, g tan 30 deg) is not reached.
+    attitudes = [m for m in sim.telemetry[0] if m.get_type() == "ATTITUDE"]
+    accels = [
+        dynamics.GRAVITY_MPS2 * math.hypot(math.tan(m.roll), math.tan(m.pitch)) for m in attitudes
+    ]
+    assert len(accels) > 50 and max(accels) <= gains.accel_max_mps2 + 1e-3
 
 
 def test_fixed_velocity_with_yaw_rate_flies_straight_while_the_body_turns(sim: Sim) -> None:
     sim.fly()
-    for _ in range(15):  # 3 s of the same north velocity with a yaw rate, at 5 Hz
-        sim.setpoint(MASK_VEL_YAWRATE, vx=4.0, yaw_rate=0.5)
-        sim.run(0.2)
+    # 5 s of the same north velocity with a yaw rate, at 5 Hz (a 4 m/s step settles in 4.5 s)
+    sim.stream(MASK_VEL_YAWRATE, 5.0, vx=4.0, yaw_rate=0.5)
     lp, att = sim.last("LOCAL_POSITION_NED"), sim.last("ATTITUDE")
-    assert lp.vx == pytest.approx(4.0, abs=0.05) and abs(lp.vy) < 0.05  # course stays north
+    assert lp.vx == pytest.approx(4.0, abs=0.01) and abs(lp.vy) < 1e-3  # course stays north
     assert att.yawspeed == pytest.approx(0.5)
 
 
-def test_turning_setpoint_stream_is_tracked_without_lag(sim: Sim) -> None:
+def test_turning_setpoint_stream_is_followed_with_a_bounded_lag(sim: Sim) -> None:
+    """As ArduCopter: a velocity stream turning at a steady rate is not predicted, it is
+    followed. Unsaturated (the turn needs speed * rate = 2 m/s/s < WPNAV_ACCEL), the loop is the
+    kinematic target's 1 / K = accel / jerk = 0.5 s and the airframe's tau_track = 0.2 s in
+    series, so the course settles atan(w 0.5) + atan(w 0.2) = 0.277 rad (0.69 s) behind the
+    turning setpoint, less half the 0.2 s stream period it holds each one for, and the speed at
+    speed / sqrt((1 + (w 0.5)^2)(1 + (w 0.2)^2)) = 4.89 m/s."""
     sim.fly()
-    rate, speed = 0.4, 5.0  # the setpoint turns clockwise seen from above (NED yaw sense)
-    errors = []
-    for k in range(40):
-        heading = rate * 0.2 * k  # of the velocity, clockwise from north
+    rate, speed, period = 0.4, 5.0, 0.2  # turning clockwise seen from above (NED yaw sense)
+    gains = sim.core.model.gains(0)
+    lags = (gains.accel_max_mps2 / gains.jerk_max_mps3, gains.tau_track_s)
+    lag = sum(math.atan(rate * tau) for tau in lags) - rate * period / 2.0
+    held = speed / math.prod(math.hypot(1.0, rate * tau) for tau in lags)
+    errors, speeds, accels = [], [], []
+    for k in range(60):  # 12 s, 4.8 rad of turn
+        heading = rate * period * k  # of the velocity, clockwise from north
         vx, vy = speed * math.cos(heading), speed * math.sin(heading)
         sim.setpoint(MASK_VEL_YAWRATE, vx=vx, vy=vy, yaw_rate=rate)
-        sim.run(0.2)
+        sim.run(period)
         s = sim.snap()
-        # Compare with the setpoint predicted to now, when the next one is due.
-        course_ned = frames.psi_to_yaw(s.course)
-        errors.append(frames.wrap_pi(course_ned - (heading + rate * 0.2)))
-    assert max(abs(e) for e in errors[10:]) < 0.02  # a lag would be rate * tau = 0.2 rad
-    assert sim.snap().speed == pytest.approx(speed, abs=0.05)
+        # The course behind the setpoint held, just before the next one comes.
+        errors.append(frames.wrap_pi(frames.psi_to_yaw(s.course) - heading))
+        speeds.append(s.speed)
+        accels.append(math.hypot(s.accel_east, s.accel_north))
+    steady = slice(25, None)  # after 5 s: the 5 m/s start-up step has settled
+    assert errors[steady] == pytest.approx([-lag] * 35, abs=0.01)  # lagging, and no more
+    assert max(errors[steady]) - min(errors[steady]) < 1e-3  # a steady lag, not a growing one
+    assert speeds[steady] == pytest.approx([held] * 35, abs=0.01)  # the speed held
+    assert max(accels) <= gains.accel_max_mps2 + 1e-9
 
 
 @pytest.mark.parametrize("frame", [dialect.MAV_FRAME_BODY_NED, dialect.MAV_FRAME_BODY_OFFSET_NED])

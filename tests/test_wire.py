@@ -219,3 +219,32 @@ def test_keys() -> None:
     with pytest.raises(ValueError):  # "$" alone would let a trailing newline through
         wire.check_swarm_name("alpha\n")
     assert wire.agent_id_of_state_key("meshswarm/alpha/uav/7/state\n") is None
+
+
+VEHICLE = wire.VehicleMessage(
+    3, "ArduCopter parameters", {"WPNAV_ACCEL": 250.0, "PSC_JERK_XY": 5.0}, 2.5, 5.0, 30.0, 10.0,
+    0.7,
+)
+
+
+def test_vehicle_round_trip_and_refusals() -> None:
+    assert wire.decode_vehicle(wire.encode_vehicle(VEHICLE)) == VEHICLE
+    good = json.loads(wire.encode_vehicle(VEHICLE))
+    for field, value, reason in (
+        ("read", {"bad name!": 1.0}, "malformed"),
+        ("read", {f"P{k}": 1.0 for k in range(17)}, "malformed"),
+        ("read", {"WPNAV_ACCEL": "fast"}, None),
+        ("accel", -1.0, None),
+        ("lean_deg", 95.0, None),
+        ("lag", float("inf"), None),
+        ("id", 0, None),
+    ):
+        doc = {**good, field: value}
+        payload = json.dumps(doc).encode()
+        with pytest.raises(wire.WireError) as err:
+            wire.decode_vehicle(payload)
+        if reason is not None:
+            assert err.value.reason == reason
+    with pytest.raises(wire.WireError):
+        wire.decode_vehicle(json.dumps({**good, "extra": 1}).encode())
+    assert wire.vehicle_key("s", 3) == "meshswarm/s/uav/3/vehicle"

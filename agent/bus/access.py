@@ -35,7 +35,11 @@ def member_publications(member: str) -> tuple[str, ...]:
     match = _AGENT_MEMBER.fullmatch(member)
     if match is not None and wire.MIN_AGENT_ID <= int(match[1]) <= wire.MAX_AGENT_ID:
         agent_id = int(match[1])
-        return (wire.state_key(_ANY_SWARM, agent_id), wire.diag_key(_ANY_SWARM, agent_id))
+        return (
+            wire.state_key(_ANY_SWARM, agent_id),
+            wire.diag_key(_ANY_SWARM, agent_id),
+            wire.vehicle_key(_ANY_SWARM, agent_id),
+        )
     return ()
 
 

@@ -13,7 +13,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
-from typing import Any, TypeVar
+from typing import Any, Generic, TypeVar
 
 import zenoh
 
@@ -64,6 +64,7 @@ class Bus:
             wire.state_key(swarm, own_id), express=True
         )
         self._diag_pub = self.session.declare_publisher(wire.diag_key(swarm, own_id))
+        self._vehicle_pub = self.session.declare_publisher(wire.vehicle_key(swarm, own_id))
         # Peers' states wait in a ring inside Zenoh (Rust, no GIL) and are decoded by the
         # caller's thread in `pump`: Zenoh's thread never takes the GIL from a guidance tick,
         # and a flood costs a bounded ring, the oldest entries dropped first.
@@ -92,6 +93,7 @@ class Bus:
             sub.undeclare()  # type: ignore[no-untyped-call]
         self._state_pub.undeclare()  # type: ignore[no-untyped-call]
         self._diag_pub.undeclare()  # type: ignore[no-untyped-call]
+        self._vehicle_pub.undeclare()  # type: ignore[no-untyped-call]
         self.session.close()  # type: ignore[no-untyped-call]
 
     # --- out ---------------------------------------------------------------------------------
@@ -101,6 +103,9 @@ class Bus:
 
     def publish_diag(self, diag: wire.DiagMessage) -> None:
         self._diag_pub.put(wire.encode_diag(diag))
+
+    def publish_vehicle(self, vehicle: wire.VehicleMessage) -> None:
+        self._vehicle_pub.put(wire.encode_vehicle(vehicle))
 
     def put_raw(self, key: str, payload: bytes) -> None:
         """Publish arbitrary bytes on any key (the GCS side and tests use it)."""
@@ -194,30 +199,43 @@ class Bus:
             wire.all_diags_key(self.swarm), zenoh.handlers.RingChannel(capacity)
         )
         self._subs.append(sub)
-        return DiagSubscription(sub, capacity)
+        return RingSubscription(sub, capacity, wire.decode_diag)
 
 
-class DiagSubscription:
-    """Agents' diagnostics in arrival order; undecodable payloads are counted, not raised."""
+    def subscribe_vehicles(self) -> VehicleSubscription:
+        """Every agent's vehicle model of this swarm (rare messages: a small ring)."""
+        sub = self.session.declare_subscriber(
+            wire.all_vehicles_key(self.swarm), zenoh.handlers.RingChannel(256)
+        )
+        self._subs.append(sub)
+        return RingSubscription(sub, 256, wire.decode_vehicle)
 
-    def __init__(self, sub: Any, capacity: int) -> None:
-        self._sub = sub
-        self.capacity = capacity
+
+class RingSubscription(Generic[T]):
+    """Messages of one kind from every agent, waiting in a Zenoh ring until `drain` decodes them
+    on the caller's thread; undecodable payloads are counted, not raised."""
+
+    def __init__(self, sub: Any, capacity: int, decode: Callable[[bytes], T]) -> None:
+        self._sub, self.capacity, self._decode = sub, capacity, decode
         self.rejected = 0
 
-    def drain(self, limit: int | None = None) -> list[wire.DiagMessage]:
+    def drain(self, limit: int | None = None) -> list[T]:
         """What waits now (at most `limit`, by default one ring's worth, so a flood cannot keep
         the caller here)."""
-        out: list[wire.DiagMessage] = []
+        out: list[T] = []
         for _ in range(self.capacity if limit is None else limit):
             sample = self._sub.try_recv()
             if sample is None:
                 break
             try:
-                out.append(wire.decode_diag(sample.payload.to_bytes()))
+                out.append(self._decode(sample.payload.to_bytes()))
             except wire.WireError:
                 self.rejected += 1
         return out
+
+
+DiagSubscription = RingSubscription[wire.DiagMessage]
+VehicleSubscription = RingSubscription[wire.VehicleMessage]
 
 
 class SwarmEmulator:

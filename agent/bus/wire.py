@@ -52,6 +52,7 @@ CommandAction = Literal["go", "abort", "hold"]
 
 _SWARM_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _MODE_NAME = re.compile(r"[A-Za-z0-9_.?-]{1,32}")
+_PARAM_NAME = re.compile(r"[A-Z0-9_]{1,16}")  # MAVLink parameter ids: at most 16 characters
 """A flight mode's name: printed on the GCS's terminal, so no control characters."""
 _STATE_KEY = re.compile(r"meshswarm/([A-Za-z0-9_-]{1,64})/uav/(\d{1,3})/state")
 
@@ -88,6 +89,14 @@ def all_states_key(swarm: str) -> str:
 
 def all_diags_key(swarm: str) -> str:
     return f"meshswarm/{swarm}/uav/*/diag"
+
+
+def vehicle_key(swarm: str, agent_id: int) -> str:
+    return f"meshswarm/{swarm}/uav/{agent_id}/vehicle"
+
+
+def all_vehicles_key(swarm: str) -> str:
+    return f"meshswarm/{swarm}/uav/*/vehicle"
 
 
 def mission_key(swarm: str) -> str:
@@ -169,6 +178,24 @@ class DiagMessage:
 
 
 @dataclass(frozen=True)
+class VehicleMessage:
+    """What one agent read of its vehicle's velocity loop and the model its guidance flies by
+    (`agent.vehicle.VelocityResponse`), published when it starts guiding and now and then."""
+
+    id: int
+    source: str
+    """The autopilot's parameters, or the defaults when they could not be read."""
+    read: Mapping[str, float]
+    """The parameters read, as the autopilot gives them."""
+    accel_max_mps2: float
+    jerk_max_mps3: float
+    lean_max_deg: float
+    speed_max_mps: float
+    lag_s: float
+    """The first-order lag the MPC predicts."""
+
+
+@dataclass(frozen=True)
 class MissionMessage:
     """The mission the GCS publishes: geometry, placement and guidance parameter overrides."""
 
@@ -225,6 +252,17 @@ def encode_diag(m: DiagMessage) -> bytes:
             "neighbours": list(m.visible_neighbours), "predicted": [list(p) for p in m.predicted],
             "missed": m.missed_deadlines, "rejected": dict(m.rejected),
             "u": list(m.command), "sp": list(m.setpoint),
+        },
+    )  # fmt: skip
+
+
+def encode_vehicle(m: VehicleMessage) -> bytes:
+    return _dumps(
+        "vehicle",
+        {
+            "id": m.id, "source": m.source, "read": dict(m.read), "accel": m.accel_max_mps2,
+            "jerk": m.jerk_max_mps3, "lean_deg": m.lean_max_deg, "speed": m.speed_max_mps,
+            "lag": m.lag_s,
         },
     )  # fmt: skip
 
@@ -430,6 +468,31 @@ def decode_diag(payload: bytes | bytearray | memoryview) -> DiagMessage:
         rejected=counts,
         command=(u_speed, u_heading),
         setpoint=(v_east, v_north),
+    )
+
+
+def decode_vehicle(payload: bytes | bytearray | memoryview) -> VehicleMessage:
+    f = _Fields(
+        _load(payload, "vehicle"),
+        {"id", "source", "read", "accel", "jerk", "lean_deg", "speed", "lag"},
+    )
+    read = f.get("read")
+    if not isinstance(read, dict) or len(read) > 16:
+        raise WireError("malformed", "'read' must be an object of at most 16 parameters")
+    values = {}
+    for name, value in read.items():
+        if not isinstance(name, str) or _PARAM_NAME.fullmatch(name) is None:
+            raise WireError("malformed", f"parameter name {str(name)[:40]!r}")
+        values[name] = _float(value, "read", -1e9, 1e9)
+    return VehicleMessage(
+        id=f.integer("id", MIN_AGENT_ID, MAX_AGENT_ID),
+        source=f.string("source"),
+        read=values,
+        accel_max_mps2=f.number("accel", 1e-3, 1e3),
+        jerk_max_mps3=f.number("jerk", 1e-3, 1e4),
+        lean_max_deg=f.number("lean_deg", 1e-3, 90.0),
+        speed_max_mps=f.number("speed", 1e-3, MAX_SPEED_MPS),
+        lag_s=f.number("lag", 0.0, 60.0),
     )
 
 

@@ -18,19 +18,23 @@ class SetpointShaper:
     the velocity its plan reaches one period on, w1 = w0 + a dt, in the mission frame. With an
     ideal vehicle (`lag_s` 0) w0 is the measured velocity. With a velocity lag the move is the
     acceleration of the setpoint itself, which the vehicle follows: w0 is the previous setpoint,
-    re-based on the measurement when the two drift apart by more than the lag can explain
-    (start, a vehicle that did not follow). A Cartesian setpoint, unlike one built from u_V and
-    u_psi (eq. 22), keeps its direction at low speed: a vehicle stopped in front of an obstacle
-    can still be sent back or sideways.
+    but never further ahead of the measured velocity than the vehicle can follow, accel_max
+    times lag_s (the lead its velocity loop builds at full acceleration): a vehicle slower than
+    planned (a lean limit, a gust, a delay) pulls the setpoint back to it instead of the plan
+    running seconds ahead. A Cartesian setpoint, unlike one built from u_V and u_psi (eq. 22),
+    keeps its direction at low speed: a vehicle stopped in front of an obstacle can still be
+    sent back or sideways.
     """
 
     def __init__(
         self, dt: float, speed_max: float, lag_s: float = 0.0, accel_max: float = 10.0
     ) -> None:
         self.dt, self.speed_max, self.lag_s = dt, speed_max, lag_s
-        self.rebase_error_mps = 1.5 + accel_max * lag_s
+        self.lead_max_mps = accel_max * lag_s
         self._last: FloatArray | None = None
-        self.rebases = 0
+        self._measured: FloatArray | None = None
+        self.pulled_back = 0
+        """Ticks on which the setpoint was pulled back towards the vehicle."""
 
     def reset(self) -> None:
         self._last = None
@@ -38,16 +42,26 @@ class SetpointShaper:
     def base(self, measured: FloatArray) -> FloatArray:
         """w0: the velocity setpoint the vehicle is following (mission frame, m/s), given its
         measured velocity (2,)."""
+        self._measured = np.array(measured, dtype=np.float64)
         if self.lag_s <= 0.0 or self._last is None:
-            return measured
-        if float(np.linalg.norm(self._last - measured)) > self.rebase_error_mps:
-            self.rebases += 1
-            return measured
-        return self._last.copy()
+            return self._measured.copy()
+        return self._within_lead(self._last)
+
+    def _within_lead(self, setpoint: FloatArray) -> FloatArray:
+        assert self._measured is not None
+        lead = setpoint - self._measured
+        norm = float(np.linalg.norm(lead))
+        if norm <= self.lead_max_mps:
+            return setpoint.copy()
+        self.pulled_back += 1
+        return self._measured + lead * (self.lead_max_mps / norm)
 
     def __call__(self, base: FloatArray, accel: FloatArray) -> tuple[float, float]:
-        """(v_east, v_north) = base + accel dt, no faster than speed_max."""
+        """(v_east, v_north) = base + accel dt, within the lead of the measured velocity (with
+        a lag) and no faster than speed_max."""
         setpoint = base + accel * self.dt
+        if self.lag_s > 0.0 and self._measured is not None:
+            setpoint = self._within_lead(setpoint)
         speed = float(np.linalg.norm(setpoint))
         if speed > self.speed_max:
             setpoint *= self.speed_max / speed

@@ -37,6 +37,7 @@ from agent.mavlink.messages import (
     PositionFix,
     command_long,
     companion_heartbeat,
+    param_name,
     position_fix,
     position_hold_setpoint,
     velocity_setpoint,
@@ -109,6 +110,9 @@ class MavlinkLink:
         self.yaw: float | None = None
         self.landed_state: int | None = None
         self._acks: deque[tuple[int, int]] = deque(maxlen=64)
+        self.param_values: dict[str, float] = {}
+        """Every parameter the autopilot has sent, by name (float-valued parameters only are
+        read: an integer in PX4's bytewise encoding would need its type)."""
         self.counters: Counter[str] = Counter()
         self._last_heartbeat_sent = -math.inf
         self._setpoint_sent_ms: int | None = None
@@ -198,6 +202,10 @@ class MavlinkLink:
         elif kind == "COMMAND_ACK":
             if int(getattr(msg, "target_system", 0)) in (0, self.source_system):
                 self._acks.append((int(msg.command), int(msg.result)))
+        elif kind == "PARAM_VALUE":
+            name = param_name(msg.param_id)
+            if name and math.isfinite(msg.param_value):
+                self.param_values[name] = float(msg.param_value)
         elif kind == "STATUSTEXT":
             text = bytes(msg.text).split(b"\0", 1)[0] if isinstance(msg.text, bytes) else msg.text
             log.info("vehicle %d: %s", self.target_system, str(text).strip())
@@ -293,6 +301,28 @@ class MavlinkLink:
                     )
                 )
         self.wait(lambda: self.fix is not None, timeout_s, "position telemetry", idle)
+
+    def read_params(
+        self, names: Iterable[str], timeout_s: float, idle: Idle = _no_idle
+    ) -> dict[str, float]:
+        """PARAM_REQUEST_READ each name (asked again every second) until all have answered or
+        the deadline; returns what arrived, by name."""
+        wanted = tuple(names)
+        deadline = self.clock() + timeout_s
+        while True:
+            missing = [n for n in wanted if n not in self.param_values]
+            if not missing or self.clock() >= deadline:
+                return {n: self.param_values[n] for n in wanted if n in self.param_values}
+            for name in missing:
+                self.send(
+                    dialect.MAVLink_param_request_read_message(
+                        self.target_system, AUTOPILOT_COMPONENT_ID, name.encode("ascii"), -1
+                    )
+                )
+            resend_at = min(self.clock() + 1.0, deadline)
+            while self.clock() < resend_at and any(n not in self.param_values for n in wanted):
+                self.poll(min(resend_at - self.clock(), 0.05))
+                idle()
 
     def set_mode(self, mode: FlightMode, timeout_s: float, idle: Idle = _no_idle) -> None:
         """Switch mode, retried while refused (an EKF without position refuses GUIDED), and
@@ -400,3 +430,4 @@ class MavlinkLink:
             lambda: self.heartbeat is not None and self.heartbeat.custom_mode == wanted,
             timeout_s, f"mode {mode.value}", idle,
         )  # fmt: skip
+

@@ -172,6 +172,12 @@ def companion_heartbeat() -> Message:
     )  # fmt: skip
 
 
+def param_name(raw: object) -> str:
+    """A PARAM_* message's param_id as text (pymavlink gives str or NUL-padded bytes)."""
+    text = raw.decode("ascii", "replace") if isinstance(raw, bytes) else str(raw)
+    return text.split("\x00", 1)[0].strip()
+
+
 def gcs_heartbeat() -> Message:
     return dialect.MAVLink_heartbeat_message(
         dialect.MAV_TYPE_GCS, dialect.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3

@@ -83,7 +83,7 @@ def run_live(
                     raise _StartError(f"could not start the swarm: {exc}") from exc
                 run = LiveRun(
                     scenario, launcher, bus, watch, diags, recorder, status_out, metrics,
-                    stop=stop, diag_feed=feed, clock=clock,
+                    stop=stop, diag_feed=feed, vehicle_feed=bus.subscribe_vehicles(), clock=clock,
                 )  # fmt: skip
                 outcome = fly(run, mission, preflight_timeout_s)
                 reason = run.reason
@@ -200,6 +200,15 @@ def _summary(
     summary["real_time_factor"] = sim_time / max(wall, 1e-9)
     summary["outcome"], summary["reason"] = outcome, reason
     summary["recording"], summary["speedup"] = "run.rrd", speedup
+    if run is not None and run.vehicle_models:
+        summary["vehicle_models"] = {
+            str(k): {
+                "source": m.source, "read": dict(m.read), "accel_max_mps2": m.accel_max_mps2,
+                "jerk_max_mps3": m.jerk_max_mps3, "lean_max_deg": m.lean_max_deg,
+                "speed_max_mps": m.speed_max_mps, "lag_s": m.lag_s,
+            }
+            for k, m in sorted(run.vehicle_models.items())
+        }  # fmt: skip
     return summary
 
 

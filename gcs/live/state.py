@@ -13,7 +13,8 @@ from typing import Literal, Protocol, TextIO
 
 import numpy as np
 
-from agent.bus import Bus
+from agent.bus import Bus, wire
+from agent.bus.session import VehicleSubscription
 from agent.guidance.saa import d_mean, swarm_topology
 from agent.scenario import Scenario
 from gcs.live.monitor import Alert, Alerts, DiagFeed, DiagLog, diag_values, lost_link
@@ -84,6 +85,9 @@ class LiveRun:
     stop: StopRequest = field(default_factory=StopRequest)
     diag_feed: DiagFeed | None = None
     """Where `diags` is filled from at each pump (None: filled by whoever made the run)."""
+    vehicle_feed: VehicleSubscription | None = None
+    """The agents' vehicle models (what each read of its vehicle), recorded as they change."""
+    vehicle_models: dict[int, wire.VehicleMessage] = field(default_factory=dict)
     ending: bool = False
     """Set once the run's outcome is decided: polls no longer act on a stop request."""
     agent_heard: dict[int, float] = field(default_factory=dict)
@@ -120,6 +124,11 @@ class LiveRun:
             self.event(text, k)
         if self.diag_feed is not None:
             self.diag_feed.drain()
+        if self.vehicle_feed is not None:
+            for model in self.vehicle_feed.drain():
+                if self.vehicle_models.get(model.id) != model:
+                    self.vehicle_models[model.id] = model
+                    self.event(vehicle_model_text(model), model.id)
         self._record_diags()
         silence = self.alerts.check_silence(
             self.clock(), self.watch.vehicles, self.agent_heard, self.diags
@@ -270,3 +279,13 @@ class LiveRun:
             self.watch.vehicles, self.status, self.diags, self.metrics, now,
             clock_s=clock_s, frame=self.last_frame,
         )  # fmt: skip
+
+
+def vehicle_model_text(m: wire.VehicleMessage) -> str:
+    """One line of what an agent read of its vehicle and the model its MPC flies by."""
+    read = ", ".join(f"{k}={v:g}" for k, v in m.read.items())
+    return (
+        f"vehicle model from {m.source}{f' ({read})' if read else ''}: accel "
+        f"{m.accel_max_mps2:.2f} m/s^2, jerk {m.jerk_max_mps3:.1f} m/s^3, lean "
+        f"{m.lean_max_deg:.0f} deg, speed {m.speed_max_mps:.1f} m/s, MPC lag {m.lag_s:.2f} s"
+    )

@@ -13,7 +13,7 @@ from enum import IntEnum
 from functools import cached_property
 
 from agent.mavlink.codec import Message, dialect
-from sitl import dynamics, telemetry
+from sitl import telemetry
 from sitl.autopilot import setpoints
 from sitl.autopilot.commands import CommandHandling
 from sitl.autopilot.common import ACCEPTED, Handler, Outbox
@@ -21,7 +21,10 @@ from sitl.autopilot.services import ServiceHandling
 from sitl.autopilot.setpoints import Setpoint
 from sitl.dynamics import MOTORS_OFF, CommandRow, Snapshot
 
-POSITION_TAU_S = 1.0  # position loop: commanded speed = distance / tau, capped
+POSITION_TAU_S = 1.0  # position loop near the point: commanded speed = distance / tau
+POSITION_BRAKE_SHARE = 0.5  # farther out it asks for a speed it can shed at this share of the
+# velocity loop's acceleration (that loop lags, so it needs the margin), as ArduCopter's
+# position controller does with its square-root controller
 LAND_FAST_ABOVE_M = 10.0  # above it landing descends at the descent limit (ArduPilot, PX4 alike)
 CLIMB_HOLD_EPS_MPS = 1e-3  # a commanded climb rate this small means "hold altitude"
 TARGET_REACHED_M = 0.1  # a takeoff is done this close below its altitude
@@ -154,18 +157,26 @@ class VehicleBase(CommandHandling, ServiceHandling):
         return CommandRow(alt_target=self._vertical_hold(snap))
 
     def _towards(self, snap: Snapshot, east: float, north: float) -> tuple[float, float, float]:
-        """Velocity to fly to a point: distance / tau, capped at the speed limit."""
+        """Velocity to fly to a point and stop there: distance / tau close in, farther out the
+        speed from which the vehicle can still brake to the point, capped at the speed limit."""
         de, dn = east - snap.east, north - snap.north
         dist = math.hypot(de, dn)
         if dist < 0.05:
             return 0.0, 0.0, dist
-        speed = min(self.params.speed_max_mps(), dist / POSITION_TAU_S)
+        brake = POSITION_BRAKE_SHARE * self.params.gains().accel_max_mps2
+        linear = brake * POSITION_TAU_S**2  # where distance / tau and the braking curve meet
+        speed = (
+            dist / POSITION_TAU_S
+            if dist <= linear
+            else math.sqrt(2.0 * brake * (dist - 0.5 * linear))
+        )
+        speed = min(self.params.speed_max_mps(), speed)
         return de / dist * speed, dn / dist * speed, dist
 
     def _fly_setpoint(self, sp: Setpoint, snap: Snapshot, now_s: float) -> CommandRow:
         """The command that flies a setpoint: a position (with its velocity as feed-forward),
-        or a velocity held at the stream's turn rate (climb rate 0 holds the altitude)."""
-        ve = vn = ff = 0.0
+        or a velocity (climb rate 0 holds the altitude)."""
+        ve = vn = 0.0
         alt_t, climb = math.nan, 0.0
         if sp.position is not None:
             ve, vn, _ = self._towards(snap, sp.position[0], sp.position[1])
@@ -176,9 +187,6 @@ class VehicleBase(CommandHandling, ServiceHandling):
             alt_t = self._alt_hold = sp.position[2]
         elif sp.velocity is not None:
             ve, vn, up = sp.velocity
-            ve, vn, ff = dynamics.turned_setpoint(
-                ve, vn, sp.course_rate, now_s - sp.received_s, sp.period_s
-            )
             if abs(up) > CLIMB_HOLD_EPS_MPS:
                 climb, self._alt_hold = up, None
             else:
@@ -187,7 +195,7 @@ class VehicleBase(CommandHandling, ServiceHandling):
             alt_t, climb = self._takeoff_alt, 0.0
         yaw_t = sp.yaw if sp.yaw is not None else math.nan
         yaw_rate = sp.yaw_rate if sp.yaw is None and sp.yaw_rate is not None else 0.0
-        return CommandRow(ve, vn, ff, alt_t, climb, yaw_t, yaw_rate)
+        return CommandRow(ve, vn, alt_t, climb, yaw_t, yaw_rate)
 
     def _begin_rtl(self, snap: Snapshot, return_alt_m: float) -> None:
         self._rtl_alt = max(return_alt_m, snap.alt)
@@ -331,4 +339,4 @@ class VehicleBase(CommandHandling, ServiceHandling):
         if isinstance(target, setpoints.Refusal):
             self.counters[target.value] += 1
         elif self._accept_setpoint("setpoints"):
-            self.setpoint = setpoints.next_setpoint(self.setpoint, msg, target, now_s, self.params)
+            self.setpoint = setpoints.accepted_setpoint(msg, target, now_s)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import struct
 
 from agent.mavlink.codec import Message, dialect
+from agent.mavlink.messages import param_name
 from sitl import telemetry
 from sitl.autopilot.common import Outbox
 from sitl.autopilot.state import VehicleState
@@ -19,12 +20,6 @@ _FTP_TERMINATE, _FTP_RESET = 1, 2
 _FTP_ERR_UNKNOWN_COMMAND, _FTP_ERR_FILE_NOT_FOUND = 7, 10
 _FTP_FILE_OPS = frozenset({3, 4, 5, 6, 7})  # list, open ro, read, create, write
 _FTP_PAYLOAD_LEN = 251
-
-
-def param_name(raw: object) -> str:
-    """A PARAM_* message's param_id as text (NUL-padded bytes or str)."""
-    text = raw.decode("ascii", "replace") if isinstance(raw, bytes) else str(raw)
-    return text.split("\x00", 1)[0].strip()
 
 
 def param_value(params: ParamStore, index: int) -> Message:

@@ -2,22 +2,20 @@
 sane, and the setpoint they make in the mission convention about home.
 
 Pure: a decoded message and the vehicle's snapshot (or home) go in, a `Target` or the `Refusal`
-a vehicle counts comes out; `next_setpoint` turns an accepted target into the `Setpoint` flown.
+a vehicle counts comes out; `accepted_setpoint` turns an accepted target into the `Setpoint` flown.
 """
 
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
 from agent import frames
 from agent.mavlink.codec import Message, dialect
-from sitl import dynamics, telemetry
+from sitl import telemetry
 from sitl.autopilot.common import finite
 from sitl.dynamics import Snapshot
-from sitl.params import ParamStore
 
 # Sanity bounds on setpoints; beyond them a setpoint is refused as absurd.
 MAX_SETPOINT_SPEED_MPS = 100.0
@@ -25,7 +23,6 @@ MAX_SETPOINT_RANGE_M = 100_000.0
 MAX_SETPOINT_ALT_M = 10_000.0
 MIN_SETPOINT_ALT_M = -1_000.0
 MAX_SETPOINT_YAW_RATE_RPS = 20.0
-STREAM_PERIOD_MAX_S = 1.0  # setpoints closer than this in time are a stream (next_setpoint)
 
 LOCAL_FRAMES = frozenset(
     {
@@ -56,10 +53,6 @@ class Setpoint:
     yaw_rate: float | None
     received_s: float
     echo: telemetry.TargetEcho
-    period_s: float = 0.0
-    """Time since the previous setpoint when they form a stream (<= 1 s apart), else 0."""
-    course_rate: float = 0.0
-    """Turn rate of the horizontal velocity setpoint over the stream (rad/s, CCW)."""
 
 
 class MaskUse(NamedTuple):
@@ -186,15 +179,8 @@ def global_target(msg: Message, home: frames.GeoPoint) -> Target | Refusal:
     return Target(position, velocity, yaw, use.yaw_rate)
 
 
-def next_setpoint(
-    previous: Setpoint | None,
-    msg: Message,
-    target: Target,
-    now_s: float,
-    params: ParamStore,
-) -> Setpoint:
-    """The setpoint an accepted target makes after `previous`: with its echo, and the period
-    and course rate (capped by the turn-rate limit in `params`) of the stream they form."""
+def accepted_setpoint(msg: Message, target: Target, now_s: float) -> Setpoint:
+    """The setpoint an accepted target makes, with its echo."""
     position, velocity, yaw = target.position, target.velocity, target.yaw
     use_rate = target.use_rate
     yaw_rate = frames.yaw_rate_to_psi_rate(msg.yaw_rate) if use_rate else None
@@ -212,11 +198,4 @@ def next_setpoint(
         yaw=frames.psi_to_yaw(yaw) if yaw is not None else 0.0,
         yaw_rate=float(msg.yaw_rate) if use_rate else 0.0,
     )
-    gap = now_s - previous.received_s if previous is not None else math.inf
-    period = gap if 0.0 < gap <= STREAM_PERIOD_MAX_S else 0.0
-    course_rate = 0.0
-    if previous is not None and previous.velocity is not None and velocity is not None:
-        course_rate = dynamics.stream_course_rate(
-            previous.velocity[:2], velocity[:2], period, params.limits().turn_rate_max_rps
-        )
-    return Setpoint(position, velocity, yaw, yaw_rate, now_s, echo, period, course_rate)
+    return Setpoint(position, velocity, yaw, yaw_rate, now_s, echo)

@@ -86,6 +86,13 @@ class Sim:
             )
         )
 
+    def stream(self, mask: int, seconds: float, rate_hz: float = 5.0, **f: float) -> None:
+        """The same setpoint every 1 / rate_hz for `seconds`, as a ground station streams it
+        (so a step can settle for longer than GUID_TIMEOUT)."""
+        for _ in range(round(seconds * rate_hz)):
+            self.setpoint(mask, **f)
+            self.run(1.0 / rate_hz)
+
     def fly(self, alt: float = 10.0) -> None:
         assert self.ack(dialect.MAV_CMD_DO_SET_MODE, 1, GUIDED) == dialect.MAV_RESULT_ACCEPTED
         assert self.ack(dialect.MAV_CMD_COMPONENT_ARM_DISARM, 1) == dialect.MAV_RESULT_ACCEPTED
