@@ -36,27 +36,36 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.guidance.geometry import wrap_angle
-from agent.vehicle import HEADING, SPEED, STATE_WIDTH, VehicleLimits, X, Y
+from agent.vehicle import (
+    DEFAULT_RESPONSE,
+    GRAVITY_MPS2,
+    HEADING,
+    SPEED,
+    STATE_WIDTH,
+    TRACKING_LAG_S,
+    VehicleLimits,
+    X,
+    Y,
+)
 from sitl.model import velocity_of
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
-GRAVITY_MPS2 = 9.80665
-
 
 @dataclass(frozen=True)
 class Gains:
     """One vehicle's closed loops and their limits. The horizontal defaults are ArduCopter's
-    stock parameters (WPNAV_ACCEL 250 cm/s/s, PSC_JERK_XY 5 m/s/s/s, ANGLE_MAX 30 deg)."""
+    stock parameters (WPNAV_ACCEL 250 cm/s/s, PSC_JERK_XY 5 m/s/s/s, ANGLE_MAX 30 deg), the
+    very loop the agent assumes of a vehicle it cannot read (`agent.vehicle.DEFAULT_RESPONSE`)."""
 
-    accel_max_mps2: float = 2.5
+    accel_max_mps2: float = DEFAULT_RESPONSE.accel_max_mps2
     """Acceleration of the kinematic velocity target (WPNAV_ACCEL)."""
-    jerk_max_mps3: float = 5.0
+    jerk_max_mps3: float = DEFAULT_RESPONSE.jerk_max_mps3
     """Jerk of the kinematic velocity target (PSC_JERK_XY)."""
-    lean_max_rad: float = math.radians(30.0)
+    lean_max_rad: float = DEFAULT_RESPONSE.lean_max_rad
     """Largest lean angle; the airframe's acceleration is at most g tan of it (ANGLE_MAX)."""
-    tau_track_s: float = 0.2
+    tau_track_s: float = TRACKING_LAG_S
     """The airframe behind its kinematic target (fitted to the recorded responses)."""
     tau_alt_s: float = 1.0
     tau_climb_s: float = 0.3

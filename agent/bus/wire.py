@@ -75,28 +75,33 @@ def check_swarm_name(name: str) -> str:
     return name
 
 
+def _uav_key(swarm: str, who: int | str, kind: str) -> str:
+    """meshswarm/<swarm>/uav/<id or *>/<kind>: one agent's messages of a kind, or everyone's."""
+    return f"meshswarm/{swarm}/uav/{who}/{kind}"
+
+
 def state_key(swarm: str, agent_id: int) -> str:
-    return f"meshswarm/{swarm}/uav/{agent_id}/state"
+    return _uav_key(swarm, agent_id, "state")
 
 
 def diag_key(swarm: str, agent_id: int) -> str:
-    return f"meshswarm/{swarm}/uav/{agent_id}/diag"
-
-
-def all_states_key(swarm: str) -> str:
-    return f"meshswarm/{swarm}/uav/*/state"
-
-
-def all_diags_key(swarm: str) -> str:
-    return f"meshswarm/{swarm}/uav/*/diag"
+    return _uav_key(swarm, agent_id, "diag")
 
 
 def vehicle_key(swarm: str, agent_id: int) -> str:
-    return f"meshswarm/{swarm}/uav/{agent_id}/vehicle"
+    return _uav_key(swarm, agent_id, "vehicle")
+
+
+def all_states_key(swarm: str) -> str:
+    return _uav_key(swarm, "*", "state")
+
+
+def all_diags_key(swarm: str) -> str:
+    return _uav_key(swarm, "*", "diag")
 
 
 def all_vehicles_key(swarm: str) -> str:
-    return f"meshswarm/{swarm}/uav/*/vehicle"
+    return _uav_key(swarm, "*", "vehicle")
 
 
 def mission_key(swarm: str) -> str:

@@ -65,9 +65,9 @@ def agent_tick(
 
     positions (N, 2), speeds (N,), headings (N,): every known aircraft including itself (its
     own measured state at own_row), as the ADS-B surrogate shares them. `topology` may be
-    passed when it was built from exactly these positions (the simulator shares one while all
-    knowledge is identical); otherwise it is computed. `setpoint_velocity`: the velocity
-    setpoint the own vehicle is following, for an MPC that models its velocity lag.
+    passed when it was built from exactly these positions; otherwise it is computed.
+    `setpoint_velocity`: the velocity setpoint the own vehicle is following, for an MPC that
+    models its velocity lag.
     """
     params = mpc.params
     if topology is None:
