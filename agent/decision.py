@@ -5,20 +5,29 @@ shaping and the failure fallback. The agent process and the in-process simulator
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from agent.guidance.mpc import TrackingMpc
+from agent.guidance.route import ObstacleMap, RouteStep, obstacle_map
+from agent.guidance.safety import StoppingModel, safe_setpoint
 from agent.guidance.setpoint import SetpointShaper
-from agent.guidance.tick import TickResult, agent_tick
+from agent.guidance.tick import Mission, TickResult, agent_tick
 from agent.mission import MissionSpec
 from agent.peers import PeerView
 
 log = logging.getLogger(__name__)
+
+PROGRESS_WINDOW_S = 60.0
+"""A vehicle whose way to the target has not shortened by PROGRESS_MIN_M over this long, while
+still far from it, is blocked (a peer parked in the only gap, a trap the route cannot see)."""
+PROGRESS_MIN_M = 10.0
 
 
 class Kinematics(Protocol):
@@ -47,13 +56,21 @@ class Decision:
     psi_rate: float
     arrived: bool
     result: TickResult | None
-    """None when the tick failed and the stop fallback was commanded."""
+    """None when the tick failed or the vehicle is blocked, and a stop was commanded."""
     neighbour_ids: tuple[int, ...] = ()
+    route: RouteStep | None = None
+    """Where the field's target term pointed, and how far the way still is."""
+    safety_override: bool = False
+    """The safety layer replaced the MPC's setpoint this tick (it would have closed on an
+    obstacle faster than the vehicle can stop)."""
+    blocked: bool = False
+    """No way to the target is left (or none was made good for PROGRESS_WINDOW_S): the
+    vehicle holds where it is."""
 
 
 class Guidance:
-    """The guidance of one agent over its mission; stateful only through its warm-started MPC
-    and its setpoint shaper."""
+    """The guidance of one agent over its mission; stateful through its warm-started MPC, its
+    setpoint shaper and its watch on progress."""
 
     def __init__(self, agent_id: int, spec: MissionSpec) -> None:
         self.agent_id = agent_id
@@ -63,7 +80,61 @@ class Guidance:
         self.shaper = SetpointShaper(
             p.sample_period_s, p.speed_max_mps, p.velocity_lag_s, p.accel_tangential_max_mps2
         )
+        self.stopping = StoppingModel.from_params(p)
+        self.world: ObstacleMap = obstacle_map(spec.mission, p.inflated_aircraft_radius_m)
         self.tick_errors = 0
+        self.safety_overrides = 0
+        self.last_override = False
+        self.blocked = False
+        self._progress: deque[float] = deque(
+            maxlen=max(2, round(PROGRESS_WINDOW_S / p.sample_period_s))
+        )
+
+    def set_mission(self, mission: Mission) -> None:
+        """The obstacle map changed in flight (an obstacle reported, one removed)."""
+        self.spec = dataclasses.replace(self.spec, mission=mission)
+        self.world = obstacle_map(mission, self.spec.params.inflated_aircraft_radius_m)
+        self._progress.clear()
+        self.blocked = False
+
+    def _hold(self, own: Kinematics, arrived: bool, route: RouteStep) -> Decision:
+        """Stop where the vehicle is (backing out of an obstacle's buffer if inside it)."""
+        self.shaper.reset()
+        hold = self._safe(own, np.zeros(2))
+        return Decision(float(hold[0]), float(hold[1]), 0.0, arrived, None, route=route,
+                        blocked=True)  # fmt: skip
+
+    def _safe(self, own: Kinematics, setpoint: np.ndarray) -> np.ndarray:
+        safe = safe_setpoint(
+            np.array([own.x, own.y]), np.array([own.vx, own.vy]), setpoint,
+            self.spec.mission.obstacles, self.spec.params.aircraft_radius_m, self.stopping,
+        )  # fmt: skip
+        self.last_override = safe.overridden
+        if safe.overridden:
+            self.safety_overrides += 1
+        return np.asarray(safe.velocity)
+
+    def _watch_progress(self, route: RouteStep, peers: int) -> None:
+        """Sticky: a vehicle that found itself blocked holds until its mission changes."""
+        if route.blocked:
+            if not self.blocked:
+                log.warning("agent %d: no way to the target is left; holding", self.agent_id)
+            self.blocked = True
+            return
+        self._progress.append(route.remaining_m)
+        p = self.spec.params
+        far = self.spec.arrival_radius_m + p.desired_distance_m * math.sqrt(peers + 1)
+        full = len(self._progress) == self._progress.maxlen
+        if (
+            full
+            and route.remaining_m > far
+            and self._progress[0] - route.remaining_m < PROGRESS_MIN_M
+        ):
+            log.warning(
+                "agent %d: no progress to the target in %.0f s; holding", self.agent_id,
+                PROGRESS_WINDOW_S,
+            )  # fmt: skip
+            self.blocked = True
 
     def step(self, own: Kinematics, peers: PeerView) -> Decision:
         positions = np.vstack([[own.x, own.y], peers.positions])
@@ -74,11 +145,15 @@ class Guidance:
             np.linalg.norm(fresh.mean(axis=0) - self.spec.mission.target)
             <= self.spec.arrival_radius_m
         )
+        route = self.world.step(positions[0])
+        self._watch_progress(route, int(peers.positions.shape[0]))
+        if self.blocked:
+            return self._hold(own, arrived, route)
         base = self.shaper.base(np.array([own.vx, own.vy]))
         try:
             result = agent_tick(
                 0, positions, speeds, headings, self.spec.mission, self.mpc,
-                setpoint_velocity=base,
+                setpoint_velocity=base, waypoint=route.waypoint,
             )  # fmt: skip
         except Exception:
             # The MPC has its own fallback for an infeasible QP; this is for anything else.
@@ -86,8 +161,11 @@ class Guidance:
             self.tick_errors += 1
             log.exception("agent %d: guidance tick failed; commanding a stop", self.agent_id)
             self.shaper.reset()
-            return Decision(0.0, 0.0, 0.0, arrived, None)
-        ve, vn = self.shaper(base, result.solution.accel)
+            return Decision(0.0, 0.0, 0.0, arrived, None, route=route)
+        shaped = np.array(self.shaper(base, result.solution.accel))
+        ve, vn = (float(v) for v in self._safe(own, shaped))
+        if self.last_override:
+            self.shaper.replace(np.array([ve, vn]))
         rate = result.u_heading  # the body turns with the path (eq. 22's u_psi)
         if not all(math.isfinite(v) for v in (ve, vn, rate)):
             self.tick_errors += 1
@@ -95,4 +173,4 @@ class Guidance:
             return Decision(0.0, 0.0, 0.0, arrived, result)
         ids = np.concatenate([[self.agent_id], peers.ids])
         neighbours = tuple(int(ids[r]) for r in result.visible_neighbours)
-        return Decision(ve, vn, rate, arrived, result, neighbours)
+        return Decision(ve, vn, rate, arrived, result, neighbours, route, self.last_override)

@@ -35,6 +35,7 @@ from agent.guidance.params import (
     build_dataclass,
     coerce_value,
 )
+from agent.guidance.route import check_flyable
 from agent.vehicle import HEADING, SPEED, STATE_WIDTH, VehicleLimits, X, Y
 
 FloatArray = NDArray[np.float64]
@@ -71,6 +72,16 @@ def shipped_scenarios() -> list[Path]:
     return sorted(scenario_dir().glob("*.toml"))
 
 
+def trap_dir() -> Path:
+    """Layouts where the straight way is blocked (walls, traps, narrow and closed openings),
+    `configs/traps/`: the obstacle safety layer's and the route's proving ground."""
+    return config_dir() / "traps"
+
+
+def trap_scenarios() -> list[Path]:
+    return sorted(trap_dir().glob("*.toml"))
+
+
 def _check(condition: bool, key: str, message: str) -> None:
     if not condition:
         raise ConfigError(f"key '{key}' {message}")
@@ -84,9 +95,14 @@ class Obstacle:
     """Centre (x, y) in the mission frame, metres."""
     radius: float
     """Radius, metres."""
+    appears_at_s: float | None = None
+    """Mission time from which the swarm knows of it (reported in flight, e.g. a new no-fly
+    zone); None: known from the start, with the mission."""
 
     def __post_init__(self) -> None:
         _check(self.radius > 0.0, "radius", f"must be positive, got {self.radius!r}")
+        if self.appears_at_s is not None:
+            _check(self.appears_at_s >= 0.0, "appears_at_s", "must not be negative")
 
 
 @dataclass(frozen=True)
@@ -119,18 +135,21 @@ class SwarmSpec:
             _check(self.start is not None, "start", "is required unless 'positions' is given")
             _check(
                 self.start_radius_m is not None,
-                "start_radius_m", "is required with 'start'",
+                "start_radius_m",
+                "is required with 'start'",
             )
             assert self.start_radius_m is not None  # for mypy: checked just above
             _check(self.start_radius_m > 0.0, "start_radius_m", "must be positive")
         else:
             _check(
                 self.start is None and self.start_radius_m is None,
-                "positions", "excludes 'start' and 'start_radius_m'",
+                "positions",
+                "excludes 'start' and 'start_radius_m'",
             )
             _check(
                 len(self.positions) == self.n,
-                "positions", f"has {len(self.positions)} entries but n = {self.n}",
+                "positions",
+                f"has {len(self.positions)} entries but n = {self.n}",
             )
         if self.speed_mps is not None:
             _check(self.speed_mps >= 0.0, "speed_mps", "must not be negative")
@@ -259,17 +278,20 @@ class Scenario:
         for i, obstacle in enumerate(self.obstacles):
             _check(
                 math.dist(self.target, obstacle.center) >= obstacle.radius + body,
-                "target", f"lies inside obstacles[{i}] (grown by the aircraft radius)",
+                "target",
+                f"lies inside obstacles[{i}] (grown by the aircraft radius)",
             )
         swarm = self.swarm
         _check(
             swarm.min_separation_m >= 2.0 * body,
-            "min_separation_m", f"must be at least twice the aircraft radius ({2.0 * body} m)",
+            "min_separation_m",
+            f"must be at least twice the aircraft radius ({2.0 * body} m)",
         )
         if swarm.positions is None:
             self._check_start_disc()
         else:
             self._check_positions(swarm.positions)
+        self._check_flyable()
         speed = self.initial_speed_mps
         _check(
             self.vehicle.speed_min_mps <= speed <= self.vehicle.speed_max_mps,
@@ -303,14 +325,25 @@ class Scenario:
             for i, obstacle in enumerate(self.obstacles):
                 _check(
                     math.dist(point, obstacle.center) >= obstacle.radius + body,
-                    "positions", f"[{k}] lies inside obstacles[{i}] (grown by the aircraft radius)",
+                    "positions",
+                    f"[{k}] lies inside obstacles[{i}] (grown by the aircraft radius)",
                 )
         separation = self.swarm.min_separation_m
         for (a, p), (b, q) in itertools.combinations(enumerate(positions), 2):
             _check(
                 math.dist(p, q) >= separation,
-                "positions", f"[{a}] and [{b}] are closer than min_separation_m = {separation} m",
+                "positions",
+                f"[{a}] and [{b}] are closer than min_separation_m = {separation} m",
             )
+
+    def _check_flyable(self) -> None:
+        """Refuse a mission with no way from the start to the target round the obstacles known
+        at the start, grown by the aircraft and its margin (UnflyableMissionError names them)."""
+        starts = self.swarm.positions if self.swarm.positions is not None else (self.swarm.start,)
+        check_flyable(
+            self.obstacles_at(0.0), self.target_array, np.array(starts, dtype=np.float64),
+            self.params.inflated_aircraft_radius_m,
+        )  # fmt: skip
 
     @property
     def initial_speed_mps(self) -> float:
@@ -320,9 +353,22 @@ class Scenario:
 
     @property
     def obstacle_array(self) -> FloatArray:
-        """(K, 3) obstacles as rows (x, y, radius)."""
-        rows = [(*o.center, o.radius) for o in self.obstacles]
+        """(K, 3) the obstacles known with the mission, as rows (x, y, radius)."""
+        return self.obstacles_at(0.0)
+
+    def obstacles_at(self, time_s: float) -> FloatArray:
+        """(K, 3) the obstacles the swarm knows of at mission time `time_s`."""
+        rows = [
+            (*o.center, o.radius)
+            for o in self.obstacles
+            if o.appears_at_s is None or o.appears_at_s <= time_s
+        ]
         return np.array(rows, dtype=np.float64).reshape(len(rows), 3)
+
+    @property
+    def obstacle_changes_s(self) -> tuple[float, ...]:
+        """Mission times at which obstacles appear, sorted."""
+        return tuple(sorted({o.appears_at_s for o in self.obstacles if o.appears_at_s is not None}))
 
     @property
     def target_array(self) -> FloatArray:
@@ -410,9 +456,7 @@ def on_sitl_vehicle(
     return dataclasses.replace(
         scenario,
         params=params,
-        sim=dataclasses.replace(
-            scenario.sim, vehicle="sitl", actuation_delay_s=actuation_delay_s
-        ),
+        sim=dataclasses.replace(scenario.sim, vehicle="sitl", actuation_delay_s=actuation_delay_s),
     )
 
 
@@ -476,8 +520,7 @@ def _build(cls: type[T], table: Mapping[str, Any], where: str) -> T:
         assert dataclasses.is_dataclass(cls)
         for spec in dataclasses.fields(cls):
             required = (
-                spec.default is dataclasses.MISSING
-                and spec.default_factory is dataclasses.MISSING
+                spec.default is dataclasses.MISSING and spec.default_factory is dataclasses.MISSING
             )
             if required and spec.name not in table:
                 raise ConfigError(f"{where}: missing required key '{spec.name}'")

@@ -39,6 +39,11 @@ class SetpointShaper:
     def reset(self) -> None:
         self._last = None
 
+    def replace(self, setpoint: FloatArray) -> None:
+        """The setpoint actually sent differs from the shaped one (the safety layer): the
+        next period builds on what was sent."""
+        self._last = np.array(setpoint, dtype=np.float64)
+
     def base(self, measured: FloatArray) -> FloatArray:
         """w0: the velocity setpoint the vehicle is following (mission frame, m/s), given its
         measured velocity (2,)."""

@@ -60,6 +60,7 @@ def agent_tick(
     mpc: TrackingMpc,
     topology: Topology | None = None,
     setpoint_velocity: FloatArray | None = None,
+    waypoint: FloatArray | None = None,
 ) -> TickResult:
     """Guidance of the vehicle at row `own_row` of what it knows.
 
@@ -67,7 +68,8 @@ def agent_tick(
     own measured state at own_row), as the ADS-B surrogate shares them. `topology` may be
     passed when it was built from exactly these positions; otherwise it is computed.
     `setpoint_velocity`: the velocity setpoint the own vehicle is following, for an MPC that
-    models its velocity lag.
+    models its velocity lag. `waypoint`: where the field's target term points (the first
+    corner of the way round a wall, `agent.guidance.route`); None: the target (the paper).
     """
     params = mpc.params
     if topology is None:
@@ -91,13 +93,12 @@ def agent_tick(
     own_position = ahead[own_row]
 
     neighbours = topology.visible_neighbours(own_row)
-    demand = guidance_demand(own_position, heading, ahead[neighbours], mission.target, params)
+    goal = mission.target if waypoint is None else waypoint
+    demand = guidance_demand(own_position, heading, ahead[neighbours], goal, params)
     reference = reference_trajectory(own_position, demand, params)
 
     others = np.arange(positions.shape[0]) != own_row
-    threats = threat_set(
-        own_position, ahead[others], velocities[others], mission.obstacles, params
-    )
+    threats = threat_set(own_position, ahead[others], velocities[others], mission.obstacles, params)
     solution = mpc.solve(
         own_position, speed, heading, reference, demand.heading, threats, setpoint_velocity
     )
