@@ -69,8 +69,9 @@ class OverrideWatch:
 
 
 ENDED_FROM: dict[str, tuple[wire.AgentStatus, ...]] = {
-    "hold": ("guiding", "arrived", "ready"),
-    "abort": ("guiding", "arrived", "ready", "holding"),  # once held, the user may want it home
+    "hold": ("guiding", "arrived", "ready", "blocked"),
+    # once held, the user may want it home
+    "abort": ("guiding", "arrived", "ready", "holding", "blocked"),
 }
 """The statuses in which the GCS's end-of-flight commands are acted on."""
 
@@ -386,7 +387,8 @@ class Agent:
             for command in self.bus.take_commands():
                 if self.status in ENDED_FROM.get(command.action, ()):
                     self._end_on(command.action)
-            if self.status in ("guiding", "failsafe_telemetry") and override.taken(link.heartbeat):
+            commanding = ("guiding", "blocked", "failsafe_telemetry")
+            if self.status in commanding and override.taken(link.heartbeat):
                 # A pilot, the GCS or the autopilot's own failsafe took the vehicle out of
                 # guided mode: it is theirs now, never fought back.
                 log.warning(
@@ -438,9 +440,14 @@ class Agent:
             self.peers.update(state, heard_s)
         view = self.peers.view(now_s)
         decision: Decision | None = None
-        if self.status == "guiding":
+        if self.status in ("guiding", "blocked"):
             decision = self.guidance.step(own, view)
-            if decision.arrived:
+            if decision.blocked and self.status == "guiding":
+                # The vehicle brakes on its velocity loop (stop setpoints from the safety
+                # layer, every tick): a position hold at speed would overshoot towards the
+                # obstacle and come back.
+                self.status = "blocked"
+            if decision.arrived and not decision.blocked:
                 self.status = "arrived"
                 log.info("agent %d: swarm arrived; holding", self.config.agent_id)
                 self.link.hold(5.0, self._idle)
@@ -489,6 +496,8 @@ class Agent:
             setpoint=_finite_pair(decision.v_east, decision.v_north, wire.MAX_SPEED_MPS)
             if decision is not None and not decision.arrived
             else (0.0, 0.0),
+            safety_overrides=self.guidance.safety_overrides if self.guidance is not None else 0,
+            overridden=decision is not None and decision.safety_override,
         )
         try:
             self.bus.publish_diag(diag)

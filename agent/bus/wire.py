@@ -45,7 +45,7 @@ MAX_LIST: Final = 1024
 
 AgentStatus = Literal[
     "waiting_mission", "preflight", "ready", "guiding", "arrived", "holding", "overridden",
-    "aborted", "failsafe_telemetry", "stopped",
+    "aborted", "failsafe_telemetry", "stopped", "blocked",
 ]  # fmt: skip
 AbortAction = Literal["hold", "rtl", "land"]
 CommandAction = Literal["go", "abort", "hold"]
@@ -180,6 +180,10 @@ class DiagMessage:
     """The guidance inputs (u_V, u_psi) of the tick (eq. 22); zeros when none was computed."""
     setpoint: tuple[float, float] = (0.0, 0.0)
     """The velocity setpoint sent (east, north, m/s); zeros when none was sent."""
+    safety_overrides: int = 0
+    """Setpoints the obstacle safety layer has replaced since guidance began."""
+    overridden: bool = False
+    """It replaced this tick's."""
 
 
 @dataclass(frozen=True)
@@ -256,7 +260,8 @@ def encode_diag(m: DiagMessage) -> bytes:
             "slack": m.slack_used, "fallback": m.fallback, "active": m.active_constraints,
             "neighbours": list(m.visible_neighbours), "predicted": [list(p) for p in m.predicted],
             "missed": m.missed_deadlines, "rejected": dict(m.rejected),
-            "u": list(m.command), "sp": list(m.setpoint),
+            "u": list(m.command), "sp": list(m.setpoint), "so": m.safety_overrides,
+            "sx": m.overridden,
         },
     )  # fmt: skip
 
@@ -443,6 +448,7 @@ def decode_diag(payload: bytes | bytearray | memoryview) -> DiagMessage:
         {
             "id", "seq", "t", "status", "tick_ms", "solver_ms", "solver_status", "slack",
             "fallback", "active", "neighbours", "predicted", "missed", "rejected", "u", "sp",
+            "so", "sx",
         },
     )  # fmt: skip
     u_speed, u_heading = _point(f.get("u"), "u", 2, MAX_INPUT)
@@ -473,6 +479,8 @@ def decode_diag(payload: bytes | bytearray | memoryview) -> DiagMessage:
         rejected=counts,
         command=(u_speed, u_heading),
         setpoint=(v_east, v_north),
+        safety_overrides=f.integer("so", 0, MAX_SEQ),
+        overridden=f.boolean("sx"),
     )
 
 
