@@ -69,7 +69,9 @@ class OverrideWatch:
 
 
 ENDED_FROM: dict[str, tuple[wire.AgentStatus, ...]] = {
-    "hold": ("guiding", "arrived", "ready", "blocked"),
+    # A blocked agent already holds, braking on the velocity loop: a position hold taken at
+    # speed would overshoot towards the obstacle.
+    "hold": ("guiding", "arrived", "ready"),
     # once held, the user may want it home
     "abort": ("guiding", "arrived", "ready", "holding", "blocked"),
 }
@@ -166,6 +168,8 @@ class Agent:
         self.spec = config.mission
         self.peers = PeerTable(config.agent_id, config.peer_stale_s, config.peer_drop_s)
         self.guidance: Guidance | None = None
+        self._mission_msg: wire.MissionMessage | None = None
+        """The bus message the mission came from (None: from a file)."""
         self.response: VelocityResponse | None = None
         """The vehicle's velocity loop as read at preflight (None: the mission's model)."""
         self._vehicle_message: wire.VehicleMessage | None = None
@@ -263,7 +267,9 @@ class Agent:
             msg = self.bus.mission()
             if msg is not None:
                 try:
-                    return MissionSpec.from_wire(msg)
+                    spec = MissionSpec.from_wire(msg)
+                    self._mission_msg = msg
+                    return spec
                 except ConfigError as exc:
                     if str(exc) != refused:
                         refused = str(exc)
@@ -387,6 +393,7 @@ class Agent:
             for command in self.bus.take_commands():
                 if self.status in ENDED_FROM.get(command.action, ()):
                     self._end_on(command.action)
+            self._take_obstacle_update()
             commanding = ("guiding", "blocked", "failsafe_telemetry")
             if self.status in commanding and override.taken(link.heartbeat):
                 # A pilot, the GCS or the autopilot's own failsafe took the vehicle out of
@@ -415,6 +422,34 @@ class Agent:
             self.stats.missed_deadlines += behind
             next_tick_ms += (behind + 1) * period_ms
             self.tick()
+
+    def _take_obstacle_update(self) -> None:
+        """The GCS republished this mission with other obstacles (one reported in flight, one
+        lifted): the guidance flies the new map from the next tick. Anything else changed in
+        it (target, parameters, frame) is refused: that is a new mission, not an update."""
+        msg = self.bus.mission()
+        if msg is None or msg is self._mission_msg or self._mission_msg is None:
+            return
+        previous, self._mission_msg = self._mission_msg, msg
+        same = dataclasses.replace(msg, obstacles=previous.obstacles) == previous
+        if not same or self.guidance is None:
+            log.error(
+                "agent %d: mission %r changed beyond its obstacles in flight; ignored",
+                self.config.agent_id, msg.mission_id,
+            )  # fmt: skip
+            return
+        try:
+            update = MissionSpec.from_wire(msg)
+        except ConfigError as exc:
+            log.error("agent %d: obstacle update refused: %s", self.config.agent_id, exc)
+            return
+        log.warning(
+            "agent %d: obstacle map updated in flight (%d obstacles)",
+            self.config.agent_id, len(msg.obstacles),
+        )  # fmt: skip
+        self.guidance.set_mission(update.mission)
+        if self.status == "blocked":
+            self.status = "guiding"
 
     def _telemetry_failsafe(self) -> None:
         if self.status == "guiding":
@@ -506,7 +541,7 @@ class Agent:
 
     def shutdown(self) -> None:
         """Leave the vehicle holding if this agent was flying it."""
-        if self.status in ("guiding", "ready"):
+        if self.status in ("guiding", "ready", "blocked"):
             try:
                 self.link.hold(3.0)
             except LinkError as exc:

@@ -47,6 +47,7 @@ EXIT_COLLISION = 4
 EXIT_LOST_VEHICLE = 5
 EXIT_TIMEOUT = 6
 EXIT_START_FAILED = 7
+EXIT_BLOCKED = 8
 LIVE_EXIT_CODES = {
     "arrived": EXIT_OK,
     "aborted": EXIT_ABORTED,
@@ -54,6 +55,7 @@ LIVE_EXIT_CODES = {
     "lost_vehicle": EXIT_LOST_VEHICLE,
     "timeout": EXIT_TIMEOUT,
     "failed": EXIT_START_FAILED,
+    "blocked": EXIT_BLOCKED,
 }
 
 
