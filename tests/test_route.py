@@ -18,16 +18,11 @@ from agent.guidance.params import ConfigError
 from agent.guidance.route import ObstacleMap, UnflyableMissionError, check_flyable
 from agent.guidance.tick import Mission
 from agent.mission import MissionSpec
-from agent.peers import PeerView
 from agent.scenario import load_scenario, shipped_scenarios, trap_dir
-from agent.vehicle import HEADING, SPEED, X, Y
+from tests.support.decisions import NO_PEERS, Own
 from tests.support.strategies import FloatArray, points, property_settings
 
 CLEARANCE = 7.0  # aircraft radius 5 m + margin 2 m, the defaults
-NO_PEERS = PeerView(
-    np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros(0),
-    np.zeros(0, dtype=bool),
-)  # fmt: skip
 
 
 def world_of(name: str) -> tuple[ObstacleMap, FloatArray]:
@@ -120,18 +115,10 @@ def guidance_for(mission: Mission) -> Guidance:
     return Guidance(1, dataclasses.replace(spec, mission=mission))
 
 
-class Own:
-    def __init__(self, state: FloatArray) -> None:
-        self.x, self.y = float(state[X]), float(state[Y])
-        self.speed, self.heading = float(state[SPEED]), float(state[HEADING])
-        self.vx = self.speed * math.cos(self.heading)
-        self.vy = self.speed * math.sin(self.heading)
-
-
 def test_a_way_closing_in_flight_blocks_and_holds() -> None:
     scenario = load_scenario(trap_dir() / "closing_gap.toml")
     guidance = guidance_for(Mission(scenario.target_array, scenario.obstacles_at(0.0)))
-    own = Own(np.array([500.0, 300.0, 5.0, math.pi / 2]))
+    own = Own(500.0, 300.0, 0.0, 5.0)
     first = guidance.step(own, NO_PEERS)
     assert not first.blocked and first.route is not None and not first.route.blocked
     (change,) = scenario.obstacle_changes_s

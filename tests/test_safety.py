@@ -24,11 +24,11 @@ from agent.guidance.safety import (
 )
 from agent.guidance.tick import Mission
 from agent.mission import MissionSpec
-from agent.peers import PeerView
 from agent.scenario import load_scenario
 from agent.vehicle import response_from_params, tuned_for
 from sitl import dynamics
 from sitl.params import ARDUPILOT, ParamStore
+from tests.support.decisions import NO_PEERS, Own
 from tests.support.scenarios import S1_N3
 from tests.support.strategies import FloatArray, planar, property_settings
 
@@ -149,18 +149,6 @@ def test_a_guidance_aiming_at_an_obstacle_never_touches_it(
     overrides: dict[str, float], delay_s: float, aim_deg: float
 ) -> None:
     assert fly_at_an_obstacle(overrides, delay_s, aim_deg) > 0.0
-
-
-NO_PEERS = PeerView(
-    np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros(0),
-    np.zeros(0, dtype=bool),
-)  # fmt: skip
-
-
-class Own:
-    def __init__(self, x: float, y: float, vx: float, vy: float) -> None:
-        self.x, self.y, self.vx, self.vy = x, y, vx, vy
-        self.speed, self.heading = math.hypot(vx, vy), math.atan2(vy, vx)
 
 
 def test_an_override_is_counted_and_reported() -> None:
