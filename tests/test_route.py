@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from agent.decision import Guidance
+from agent.decision import PROGRESS_WINDOW_S, Guidance
 from agent.guidance.params import ConfigError
 from agent.guidance.route import ObstacleMap, UnflyableMissionError, check_flyable
 from agent.guidance.tick import Mission
@@ -155,3 +155,17 @@ def test_the_waypoint_is_always_in_sight(
     )  # fmt: skip
     assert clear_of_grown_discs(sub, np.vstack((position, step.waypoint)))
     assert step.remaining_m >= float(np.linalg.norm(target - position)) - 1e-6
+
+
+def test_a_vehicle_that_makes_no_way_for_a_minute_is_blocked() -> None:
+    """A peer parked in the only gap, a trap the map cannot see: the watchdog on progress."""
+    scenario = load_scenario(trap_dir() / "wall_gap.toml")
+    guidance = guidance_for(Mission(scenario.target_array, scenario.obstacle_array))
+    window = round(PROGRESS_WINDOW_S / scenario.params.sample_period_s)
+    stuck = Own(500.0, 300.0, 0.0, 0.0)
+    decisions = [guidance.step(stuck, NO_PEERS) for _ in range(window + 1)]
+    assert not any(d.blocked for d in decisions[: window - 1])
+    assert decisions[-1].blocked
+    moving = guidance_for(Mission(scenario.target_array, scenario.obstacle_array))
+    for k in range(window + 20):  # 5 m/s along its way: never blocked
+        assert not moving.step(Own(500.0, 100.0 + k, 0.0, 5.0), NO_PEERS).blocked
