@@ -23,6 +23,22 @@ from typing import Any
 
 from agent.scenario import load_scenario, on_sitl_vehicle, shipped_scenarios
 from gcs.sim import simulate
+from gcs.summary import aggregate_smoothness
+
+SMOOTHNESS_COLUMNS = (
+    ("u_psi_sign_changes_per_min", "psi sc/min", "{:10.1f}"),
+    ("u_v_sign_changes_per_min", "V sc/min", "{:8.1f}"),
+    ("u_psi_sign_changes_per_min_quiet", "psi quiet", "{:9.1f}"),
+    ("u_psi_at_limit_share", "psi@lim", "{:7.1%}"),
+    ("u_v_at_limit_share", "V@lim", "{:6.1%}"),
+    ("turn_rate_rms_rps", "turn rms", "{:8.2f}"),
+    ("accel_along_rms_mps2", "a along", "{:7.2f}"),
+    ("accel_across_rms_mps2", "a across", "{:8.2f}"),
+    ("path_ratio_mean", "path mean", "{:9.3f}"),
+    ("path_ratio_max", "path max", "{:8.3f}"),
+    ("energy_mean_m2ps3", "energy", "{:7.0f}"),
+)
+"""(smoothness key, column head, format) of the smoothness table: medians over the seeds."""
 
 
 def fly(job: tuple[Path, int, float | None, bool]) -> dict[str, Any]:
@@ -83,6 +99,19 @@ def main() -> None:
             failures.append(f"{name}: arrival or collision bar")
         if any(abs(d - d_bar) > 0.1 * d_bar for d in d_means):
             failures.append(f"{name}: d_mean_final_m outside 10 % of {d_bar}")
+    print("\nsmoothness, median over the seeds (sc: sign changes per vehicle-minute; @lim: share")
+    print("of ticks at the bound; rms of the flown turn rate [rad/s] and acceleration [m/s^2];")
+    print("path / straight line; energy: integral of |a|^2 per vehicle [m^2/s^3])")
+    widths = [len(f.format(0.0)) for _, _, f in SMOOTHNESS_COLUMNS]
+    print(f"{'scenario':8s} " + " ".join(f"{h:>{w}s}" for (_, h, _), w in
+                                        zip(SMOOTHNESS_COLUMNS, widths, strict=True)))  # fmt: skip
+    for path in paths:
+        medians = aggregate_smoothness([r for r in runs if r["scenario"] == path.stem])
+        cells = []
+        for (key, _, fmt), width in zip(SMOOTHNESS_COLUMNS, widths, strict=True):
+            value = medians[key]["median"]
+            cells.append(f"{'n/a':>{width}s}" if value is None else fmt.format(value))
+        print(f"{path.stem:8s} " + " ".join(cells))
     speed_run = simulate(
         load_scenario(next(p for p in shipped_scenarios() if p.stem == "s2_n10")), 0
     )

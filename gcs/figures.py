@@ -4,8 +4,11 @@
 `summary.json` and `packing.json` when present, and writes:
 
 - per run `<run>_trajectories.png`, `<run>_snapshots.png`, `<run>_distances_uav<id>.png` (from
-  the first UAV and the last, or those asked for), `<run>_d_mean.png`, `<run>_controls.png`;
-- once `solve_time_histogram.png` (every recorded MPC solve of every run) and
+  the first UAV and the last, or those asked for), `<run>_d_mean.png`, `<run>_controls.png`
+  (shaded where collision avoidance was active, with the run's smoothness block from
+  summary.json);
+- once `solve_time_histogram.png` (every recorded MPC solve of every run),
+  `smoothness.png` (every run's smoothness block, if summary.json has one) and
   `packing_density.png` (Figure 30) if `packing.json` exists.
 
 The series drawn are computed by the small pure functions at the top, which the tests check.
@@ -15,7 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,6 +40,9 @@ _log = logging.getLogger(__name__)
 
 _DPI = 120
 _SNAPSHOT_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
+DIAG_HOLD_S = 1.0
+"""An agent's diagnostic stands for it this long after its tick (as the live view's
+`DIAG_FRESH_S`); beyond, nothing is known."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -78,6 +84,32 @@ def split_by_mask(values: FloatArray, mask: BoolArray) -> tuple[FloatArray, Floa
     on = np.where(on_mask, v, np.nan)
     off = np.where(np.asarray(mask, dtype=np.bool_), np.nan, v)
     return on, off
+
+
+def held_series(
+    times: FloatArray, sample_times: FloatArray, values: FloatArray, max_age_s: float
+) -> FloatArray:
+    """`values` sampled at `sample_times` (increasing), held: at each of `times` the latest
+    sample at or before it, NaN before the first or once older than max_age_s."""
+    t = np.asarray(times, dtype=np.float64)
+    st = np.asarray(sample_times, dtype=np.float64)
+    if st.size == 0:
+        return np.full(t.shape, np.nan)
+    k = np.searchsorted(st, t + 1e-9, side="right") - 1  # a sample at a tick's own time counts
+    last = np.maximum(k, 0)
+    fresh = (k >= 0) & (t - st[last] <= max_age_s)
+    return np.asarray(np.where(fresh, np.asarray(values, dtype=np.float64)[last], np.nan))
+
+
+def avoiding_series(run: RunData) -> BoolArray:
+    """(T, N): whether each vehicle had a threat constrained in its MPC at each tick (its
+    recorded `active_constraints`, held DIAG_HOLD_S); False where none was recorded."""
+    out = np.zeros((run.times.size, run.n), dtype=np.bool_)
+    for row, agent_id in enumerate(run.ids):
+        sample_times, values = run.diag_series("active_constraints", int(agent_id))
+        held = held_series(run.times, sample_times, values, DIAG_HOLD_S)
+        out[:, row] = np.nan_to_num(held) > 0.0
+    return out
 
 
 def snapshot_indices(times: FloatArray, count: int = 5) -> IntArray:
@@ -283,21 +315,130 @@ def plot_d_mean(run: RunData) -> Figure:
     return fig
 
 
-def plot_controls(run: RunData) -> Figure:
-    """Fig. 10: the TTCAA control signals u_psi and u_V of every vehicle."""
-    fig, (a1, a2) = _subplots(2, 1, figsize=(9, 6), sharex=True)
+SMOOTHNESS_LINES: tuple[tuple[str, str, str], ...] = (
+    ("u_psi_sign_changes_per_min", "u_psi sign changes / veh-min", "{:.1f}"),
+    ("u_v_sign_changes_per_min", "u_V sign changes / veh-min", "{:.1f}"),
+    ("u_psi_sign_changes_per_min_quiet", "  of them while not avoiding", "{:.1f}"),
+    ("u_psi_at_limit_share", "u_psi at its limit", "{:.1%}"),
+    ("u_v_at_limit_share", "u_V at its bounds", "{:.1%}"),
+    ("turn_rate_rms_rps", "turn rate flown, RMS [rad/s]", "{:.2f}"),
+    ("accel_along_rms_mps2", "accel. along path, RMS [m/s^2]", "{:.2f}"),
+    ("accel_across_rms_mps2", "accel. across path, RMS [m/s^2]", "{:.2f}"),
+    ("path_ratio_mean", "path / straight line, mean", "{:.3f}"),
+    ("path_ratio_max", "path / straight line, max", "{:.3f}"),
+    ("energy_mean_m2ps3", "integral of |a|^2, mean [m^2/s^3]", "{:.0f}"),
+    ("avoidance_share", "ticks avoiding", "{:.1%}"),
+)
+"""(key of the smoothness block, label, format) as the figures show it."""
+
+
+def smoothness_text(block: Mapping[str, Any]) -> str:
+    """The smoothness block as lines of text (figures left out where absent)."""
+    lines = []
+    for key, label, fmt in SMOOTHNESS_LINES:
+        value = block.get(key)
+        if isinstance(value, int | float) and np.isfinite(value):
+            lines.append(f"{label}: {fmt.format(value)}")
+    return "\n".join(lines)
+
+
+def plot_controls(run: RunData, smoothness: Mapping[str, Any] | None = None) -> Figure:
+    """Fig. 10: the TTCAA control signals u_psi and u_V of every vehicle, shaded where at least
+    one vehicle was avoiding (a threat constrained in its MPC), over the number avoiding; with
+    the run's smoothness block (summary.json) beside it when given."""
+    fig, (a1, a2, a3) = _subplots(
+        3, 1, figsize=(11 if smoothness else 9, 7), sharex=True,
+        gridspec_kw={"height_ratios": [3, 3, 1]},
+    )  # fmt: skip
     colors = _vehicle_colors(run.n)
     for i in range(run.n):
         a1.plot(run.times, run.u_heading[:, i], color=colors[i], lw=0.8, label=f"UAV {run.ids[i]}")
         a2.plot(run.times, run.u_speed[:, i], color=colors[i], lw=0.8)
+    avoiding = avoiding_series(run).sum(axis=1)
+    for a, b in true_intervals(avoiding > 0):
+        # from the first avoiding tick to the tick after the last: a lone tick still shows
+        start, stop = run.times[a], run.times[min(b, run.times.size - 1)]
+        for ax in (a1, a2, a3):
+            ax.axvspan(start, stop, color="tab:red", alpha=0.12, lw=0, label="_avoiding")
+    a3.step(run.times, avoiding, where="post", color="tab:red", lw=0.9)
+    a3.set_ylim(0, max(run.n, 1) + 0.5)
     a1.set_ylabel(r"$u_\psi$ [rad/s]")
     a2.set_ylabel(r"$u_V$ [m/s$^2$]")
-    a2.set_xlabel("time [s]")
-    for a in (a1, a2):
+    a3.set_ylabel("avoiding", fontsize=8)
+    a3.set_xlabel("time [s]  (shaded: a threat constrained in at least one MPC)")
+    for a in (a1, a2, a3):
         a.grid(True, alpha=0.3)
     if run.n <= 12:
         a1.legend(fontsize=7, ncol=min(run.n, 5), loc="best")
     a1.set_title(f"{run.mission.name}: control signals")
+    if smoothness:
+        text = smoothness_text(smoothness)
+        if text:
+            fig.subplots_adjust(right=0.72)
+            fig.text(
+                0.74, 0.88, "smoothness\n" + text, va="top", ha="left", fontsize=7.5,
+                family="monospace",
+                bbox={"boxstyle": "round,pad=0.4", "fc": "white", "ec": "0.7"},
+            )  # fmt: skip
+    return fig
+
+
+SMOOTHNESS_PANELS: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
+    (
+        "sign changes / vehicle-minute",
+        (("u_psi_sign_changes_per_min", "$u_\\psi$"), ("u_v_sign_changes_per_min", "$u_V$")),
+    ),
+    (
+        "share of ticks at a limit",
+        (("u_psi_at_limit_share", "$u_\\psi$"), ("u_v_at_limit_share", "$u_V$")),
+    ),
+    ("turn rate flown, RMS [rad/s]", (("turn_rate_rms_rps", ""),)),
+    (
+        "acceleration flown, RMS [m/s$^2$]",
+        (("accel_along_rms_mps2", "along"), ("accel_across_rms_mps2", "across")),
+    ),
+    ("path / straight line", (("path_ratio_mean", "mean"), ("path_ratio_max", "max"))),
+    (r"$\int |a|^2 dt$ per vehicle, mean [m$^2$/s$^3$]", (("energy_mean_m2ps3", ""),)),
+)
+"""(panel title, (key of the smoothness block, legend label) drawn as bars side by side) of
+`smoothness.png`."""
+
+
+def read_smoothness(summary_path: Path) -> list[tuple[str, str | None, dict[str, Any]]]:
+    """(run name, recording, smoothness block) of every run of a summary.json with one."""
+    data = json.loads(summary_path.read_text())
+    out = []
+    for k, run in enumerate(data.get("runs", [])):
+        block = run.get("smoothness")
+        if isinstance(block, dict):
+            name = f"{run.get('scenario', 'run')}-{run.get('seed', k)}"
+            recording = run.get("recording")
+            out.append((name, recording if isinstance(recording, str) else None, block))
+    return out
+
+
+def plot_smoothness(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> Figure:
+    """Every run's smoothness block (summary.json), one bar per run and figure."""
+    fig, axes = _subplots(2, 3, figsize=(max(10.0, 0.45 * len(rows) + 8), 6.5), squeeze=False)
+    x = np.arange(len(rows))
+    for ax, (title, bars) in zip(axes.flat, SMOOTHNESS_PANELS, strict=True):
+        width = 0.8 / len(bars)
+        for j, (key, label) in enumerate(bars):
+            values = [
+                float(v) if isinstance(v := block.get(key), int | float) else np.nan
+                for _, block in rows
+            ]
+            ax.bar(x + (j - (len(bars) - 1) / 2) * width, values, width, label=label)
+        if bars[0][0].startswith("path_ratio"):
+            ax.set_ylim(bottom=1.0)  # a ratio is at least 1: what matters is above it
+        ax.set_title(title, fontsize=9)
+        ax.set_xticks(x)
+        ax.set_xticklabels([name for name, _ in rows], rotation=60, ha="right", fontsize=7)
+        ax.grid(True, axis="y", alpha=0.3)
+        if len(bars) > 1:
+            ax.legend(fontsize=7)
+    fig.suptitle("Smoothness of every run (summary.json)")
+    fig.tight_layout()
     return fig
 
 
@@ -420,9 +561,14 @@ def _save(fig: Figure, path: Path, written: list[Path]) -> None:
 
 
 def run_figures(
-    run: RunData, stem: str, out_dir: Path, distance_uavs: Sequence[int] | None = None
+    run: RunData,
+    stem: str,
+    out_dir: Path,
+    distance_uavs: Sequence[int] | None = None,
+    smoothness: Mapping[str, Any] | None = None,
 ) -> list[Path]:
-    """The per-run PNG set, named `<stem>_<figure>.png`."""
+    """The per-run PNG set, named `<stem>_<figure>.png`; `smoothness`: the run's block of
+    summary.json, shown beside its controls."""
     written: list[Path] = []
     if run.times.size == 0 or run.n == 0:
         _log.warning("%s: no frames recorded, no per-run figures", stem)
@@ -433,7 +579,7 @@ def run_figures(
         path = out_dir / f"{stem}_distances_uav{run.ids[ref]}.png"
         _save(plot_distances(run, ref), path, written)
     _save(plot_d_mean(run), out_dir / f"{stem}_d_mean.png", written)
-    _save(plot_controls(run), out_dir / f"{stem}_controls.png", written)
+    _save(plot_controls(run, smoothness), out_dir / f"{stem}_controls.png", written)
     return written
 
 
@@ -449,6 +595,9 @@ def write_figures(
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     samples: list[FloatArray] = []
+    summary = run_dir / "summary.json"
+    smooth = read_smoothness(summary) if summary.is_file() else []
+    by_recording = {recording: block for _, recording, block in smooth if recording}
     for rrd in sorted(run_dir.glob("*.rrd")):
         try:
             run = load_run(rrd)
@@ -456,12 +605,15 @@ def write_figures(
             _log.warning("%s: not drawn (%s)", rrd.name, exc)
             continue
         samples.append(run.solve_ms.reshape(-1))
-        written.extend(run_figures(run, rrd.stem, out, distance_uavs))
-    summary = run_dir / "summary.json"
+        block = by_recording.get(rrd.name)
+        written.extend(run_figures(run, rrd.stem, out, distance_uavs, block))
     stats = read_solve_stats(summary) if summary.is_file() else []
     if samples or stats:
         all_samples = np.concatenate(samples) if samples else np.zeros(0)
         _save(plot_solve_histogram(all_samples, stats), out / "solve_time_histogram.png", written)
+    if smooth:
+        rows = [(name, block) for name, _, block in smooth]
+        _save(plot_smoothness(rows), out / "smoothness.png", written)
     packing = run_dir / "packing.json"
     if packing.is_file():
         d_bar, results = read_packing(packing)

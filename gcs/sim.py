@@ -18,9 +18,9 @@ import dataclasses
 import math
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,11 +29,13 @@ from agent.bus.wire import StateMessage
 from agent.decision import Decision, Guidance
 from agent.guidance.qp import SolveStatus
 from agent.guidance.saa import Topology, d_mean, swarm_topology
+from agent.guidance.tick import Mission
 from agent.mission import MissionSpec
 from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerTable
 from agent.scenario import Scenario, initial_states
 from agent.vehicle import ARDUCOPTER_PARAMS, HEADING, SPEED, response_from_params, tuned_for
-from gcs.metrics import RunMetrics
+from gcs.metrics import CommandLimits, RunMetrics
+from gcs.record.schema import SAFETY_OVERRIDE_EVENT
 from gcs.summary import RunSummary, run_summary
 from gcs.trace import MissionGeometry, SwarmFrame
 from sitl.params import ARDUPILOT, ParamStore
@@ -52,6 +54,28 @@ class FrameSink(Protocol):
     def log_mission(self, mission: MissionGeometry) -> None: ...
 
     def log_frame(self, frame: SwarmFrame) -> None: ...
+
+
+@runtime_checkable
+class DiagSink(Protocol):
+    """A sink that also takes the agents' per-tick diagnostics (the rerun recorder): the
+    simulator gives it each agent's `active_constraints`, as a live run's agents do."""
+
+    def log_diag(self, time_s: float, agent_id: int, values: Mapping[str, float]) -> None: ...
+
+
+BLOCKED_HOLD_S = 10.0
+"""A run in which a vehicle found itself blocked goes on this long (the vehicles braking to a
+hold), then ends."""
+
+
+@runtime_checkable
+class EventSink(Protocol):
+    """A sink that also takes text events (the rerun recorder)."""
+
+    def log_event(
+        self, time_s: float, text: str, *, level: str = "INFO", agent_id: int | None = None
+    ) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -107,7 +131,7 @@ def mission_geometry(scenario: Scenario) -> MissionGeometry:
         name=scenario.name,
         target=scenario.target_array,
         arrival_radius_m=scenario.arrival_radius_m,
-        obstacles=scenario.obstacle_array,
+        obstacles=scenario.obstacles_at(math.inf),  # the map shows obstacles reported later too
         desired_distance_m=scenario.params.desired_distance_m,
         aircraft_radius_m=scenario.params.aircraft_radius_m,
         ids=np.arange(1, scenario.swarm.n + 1, dtype=np.int64),
@@ -126,7 +150,10 @@ def simulate(
     n, dt = scenario.swarm.n, params.sample_period_s
     rng = np.random.default_rng(seed)
     spec = MissionSpec.from_scenario(scenario)
-    obstacles = spec.mission.obstacles
+    # Contacts count against the obstacles there at the time (one reported in flight appears
+    # when it is reported).
+    obstacles = scenario.obstacles_at(0.0)
+    reported = deque(scenario.obstacle_changes_s)
     peers = [PeerTable(i + 1, PEER_STALE_S, PEER_DROP_S) for i in range(n)]
     physics_dt = dt / max(1, round(dt / PHYSICS_SUBSTEP_S))
     plant: FleetPlant
@@ -151,6 +178,11 @@ def simulate(
     metrics = RunMetrics(aircraft_radius=params.aircraft_radius_m)
     if sink is not None:
         sink.log_mission(mission_geometry(scenario))
+    diag_sink: DiagSink | None = sink if isinstance(sink, DiagSink) else None
+    event_sink: EventSink | None = sink if isinstance(sink, EventSink) else None
+    blocked: list[int] = []
+    ends_at: float | None = None
+    overriding = [False] * n
 
     solver_ms: list[float] = []
     tick_ms: list[float] = []
@@ -164,7 +196,18 @@ def simulate(
     for tick in range(max_ticks):
         now = tick * dt
         positions = states[:, :2]
-        measured = [_measured(row, v) for row, v in zip(states, plant.velocities(), strict=True)]
+        velocities = plant.velocities().copy()
+        measured = [_measured(row, v) for row, v in zip(states, velocities, strict=True)]
+        while reported and reported[0] <= now + 1e-9:
+            reported.popleft()
+            obstacles = scenario.obstacles_at(now + 1e-9)
+            known = Mission(spec.mission.target, obstacles)
+            for agent in agents:
+                agent.set_mission(known)  # as the GCS republishes the mission in a live run
+            if event_sink is not None:
+                event_sink.log_event(
+                    now, f"obstacle map updated: {known.obstacles.shape[0]} obstacles"
+                )
         for receiver, state in bus.deliver(_broadcast(tick, now, measured)):
             peers[receiver].update(state, now)
         decisions: list[Decision] = []
@@ -189,10 +232,36 @@ def simulate(
             truth.n_subswarms,
             swarm_d_mean,
         )
+        threats = np.array(
+            [d.result.solution.active_threats if d.result is not None else 0 for d in decisions]
+        )
+        metrics.observe_flight(now, positions, velocities, *_commands(decisions), threats > 0)
         if sink is not None:
             sink.log_frame(_frame(now, states, truth, decisions, swarm_d_mean))
+        if event_sink is not None:
+            for i, d in enumerate(decisions):
+                if d.safety_override and not overriding[i]:
+                    event_sink.log_event(now, SAFETY_OVERRIDE_EVENT, level="WARN", agent_id=i + 1)
+        overriding = [d.safety_override for d in decisions]
+        if diag_sink is not None:
+            for i, count in enumerate(threats):
+                values = {
+                    "active_constraints": float(count),
+                    "safety_override": float(decisions[i].safety_override),
+                }
+                diag_sink.log_diag(now, i + 1, values)
         if np.linalg.norm(positions.mean(axis=0) - spec.mission.target) <= spec.arrival_radius_m:
             arrived_at = now
+            break
+        blocked = [i + 1 for i, d in enumerate(decisions) if d.blocked]
+        if blocked and ends_at is None:
+            # The swarm cannot make its mission: it holds, and the run ends once the vehicles
+            # had time to stop (their braking is flown and checked for contact, as live).
+            ends_at = now + BLOCKED_HOLD_S
+            if event_sink is not None:
+                why = f"mission ended: blocked (vehicles {blocked}); holding"
+                event_sink.log_event(now, why, level="WARN")
+        if ends_at is not None and now >= ends_at:
             break
         plant.follow(decisions)
         trace = plant.advance(dt)
@@ -211,6 +280,12 @@ def simulate(
         qp_inaccurate_ticks=inaccurate_ticks,
         solver_ms=solver_ms,
         tick_ms=tick_ms,
+        limits=CommandLimits.of(spec.params),
+    )
+    summary["safety_overrides"] = sum(agent.safety_overrides for agent in agents)
+    summary["blocked"] = blocked
+    summary["outcome"] = (
+        "arrived" if arrived_at is not None else ("blocked" if blocked else "timeout")
     )
     return RunOutcome(summary=summary, final_states=states)
 
@@ -236,6 +311,15 @@ def _state_message(agent_id: int, seq: int, boot_ms: int, m: Measured) -> StateM
     )  # fmt: skip
 
 
+def _commands(decisions: list[Decision]) -> tuple[FloatArray, FloatArray]:
+    """(N,) u_V and (N,) u_psi of the tick; zeros for a failed tick (it flew the fallback)."""
+    results = [d.result for d in decisions]
+    return (
+        np.array([r.u_speed if r is not None else 0.0 for r in results]),
+        np.array([r.u_heading if r is not None else 0.0 for r in results]),
+    )
+
+
 def _frame(
     now: float,
     states: FloatArray,
@@ -244,6 +328,7 @@ def _frame(
     swarm_d_mean: float,
 ) -> SwarmFrame:
     results = [d.result for d in decisions]
+    u_speed, u_heading = _commands(decisions)
     n_p = max(
         (r.solution.predicted_positions.shape[0] for r in results if r is not None), default=1
     )
@@ -259,8 +344,8 @@ def _frame(
         positions=states[:, :2].copy(),
         speeds=states[:, SPEED].copy(),
         headings=states[:, HEADING].copy(),
-        u_speed=np.array([r.u_speed if r is not None else 0.0 for r in results]),
-        u_heading=np.array([r.u_heading if r is not None else 0.0 for r in results]),
+        u_speed=u_speed,
+        u_heading=u_heading,
         arcs=truth.arcs,
         arc_visible=truth.visible,
         subswarm=truth.subswarm,

@@ -12,7 +12,7 @@ from typing import Any, NotRequired, TypedDict
 import numpy as np
 
 from agent.scenario import Scenario
-from gcs.metrics import RunMetrics
+from gcs.metrics import CommandLimits, RunMetrics, Smoothness
 
 FINAL_WINDOW_S = 10.0
 """d_mean_final_m averages eq. 30 over this last stretch of the run."""
@@ -53,11 +53,17 @@ class RunSummary(TypedDict):
     order: float
     union: float
     connectivity: float
+    smoothness: Smoothness
+    """How smoothly the vehicles were commanded and flew (`gcs.metrics.smoothness`)."""
     real_time_factor: NotRequired[float]
     recording: NotRequired[str]
     """The run's rerun recording, relative to summary.json."""
     outcome: NotRequired[str]
-    """Live runs: arrived, aborted, collision, lost_vehicle, timeout or failed."""
+    """arrived, timeout or blocked; live runs also aborted, collision, lost_vehicle, failed."""
+    safety_overrides: NotRequired[int]
+    """Setpoints the obstacle safety layer replaced, over every vehicle."""
+    blocked: NotRequired[list[int]]
+    """Ids of the vehicles that found no way left to the target and held (the run ended)."""
     reason: NotRequired[str]
     speedup: NotRequired[float]
     vehicle_models: NotRequired[dict[str, dict[str, Any]]]
@@ -88,9 +94,11 @@ def run_summary(
     qp_inaccurate_ticks: int,
     solver_ms: list[float],
     tick_ms: list[float],
+    limits: CommandLimits,
 ) -> RunSummary:
     """One run's summary (the `runs` rows of summary.json), shared by the in-process simulator
-    and the live ground station so both report the same keys computed the same way."""
+    and the live ground station so both report the same keys computed the same way; `limits`:
+    the command bounds the agents flew by (for the smoothness block's shares at a limit)."""
     averages = metrics.averages()
     return {
         "scenario": scenario.name,
@@ -116,6 +124,7 @@ def run_summary(
         "order": averages["order"],
         "union": averages["union"],
         "connectivity": averages["connectivity"],
+        "smoothness": metrics.smoothness(limits),
     }
 
 
@@ -169,4 +178,20 @@ def aggregate(runs: Sequence[RunSummary]) -> dict[str, Any]:
         },
         "real_time_factor": median("real_time_factor"),
         **{key: median(key) for key in ("safety", "order", "union", "connectivity")},
+        "smoothness": aggregate_smoothness(runs),
     }
+
+
+def aggregate_smoothness(runs: Sequence[RunSummary]) -> dict[str, dict[str, float | None]]:
+    """Per smoothness figure, its median over the runs and its largest (for the rates, shares
+    at a limit, RMS, ratios and energy: the roughest run's); runs without the block, or without
+    the figure, are left out."""
+    blocks: list[Mapping[str, Any]] = [b for r in runs if (b := r.get("smoothness")) is not None]
+    out: dict[str, dict[str, float | None]] = {}
+    for key in Smoothness.__annotations__:
+        data = [float(v) for b in blocks if (v := b.get(key)) is not None and math.isfinite(v)]
+        out[key] = {
+            "median": statistics.median(data) if data else None,
+            "max": max(data) if data else None,
+        }
+    return out

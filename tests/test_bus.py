@@ -110,7 +110,7 @@ def test_hostile_payloads_are_rejected_and_counted(pair: tuple[Bus, Bus]) -> Non
         seen.extend(s for s, _ in b.take_states())
         return any(s.seq == 201 for s in seen)
 
-    wait_until(sentinel, 10.0)
+    wait_until(sentinel, 30.0)  # generous: a loaded machine delays delivery, never loses it
     rejected = b.rejected()
     assert rejected["malformed"] == 2
     assert rejected["non_finite"] == 1

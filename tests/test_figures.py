@@ -10,10 +10,14 @@ import pytest
 from matplotlib.colors import same_color
 
 from gcs.figures import (
+    avoiding_series,
     distance_rows,
     distance_series,
+    held_series,
     main,
+    plot_controls,
     plot_distances,
+    smoothness_text,
     snapshot_indices,
     split_by_mask,
     subswarm_change_indices,
@@ -29,7 +33,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 def _write_run(path: Path, n_ticks: int = 40) -> None:
     """Three UAVs flying east; UAV 3 drifts behind an obstacle for a while (arc 1-3 hidden
-    for ticks 10..19), UAV 4 is never a neighbour of UAV 1."""
+    for ticks 10..19, while it has a threat constrained), UAV 4 is never a neighbour of UAV 1."""
     ids = np.array([1, 2, 3, 4])
     mission = MissionGeometry(
         name="fig-test",
@@ -65,6 +69,7 @@ def _write_run(path: Path, n_ticks: int = 40) -> None:
                     d_mean_m=39.0 + 0.05 * k,
                 )
             )
+            rec.log_diag(0.5 * k, 3, {"active_constraints": float(10 <= k < 20)})
 
 
 # -- pure helpers --------------------------------------------------------------------------
@@ -99,6 +104,20 @@ def test_true_intervals_and_split() -> None:
     np.testing.assert_array_equal(np.isfinite(off), ~mask)
     on2, _ = split_by_mask(values, np.array([False, False, True, False, False, False, False]))
     np.testing.assert_array_equal(np.isfinite(on2), [0, 1, 1, 1, 0, 0, 0])
+
+
+def test_held_series_holds_each_sample_until_it_is_too_old() -> None:
+    times = np.array([-0.5, 0.0, 0.5, 1.0, 2.0, 3.5])
+    held = held_series(times, np.array([0.0, 1.0, 2.0]), np.array([1.0, 0.0, 3.0]), 1.0)
+    np.testing.assert_array_equal(held, [np.nan, 1.0, 1.0, 0.0, 3.0, np.nan])
+    assert np.isnan(held_series(times, np.zeros(0), np.zeros(0), 1.0)).all()
+
+
+def test_smoothness_text_shows_what_the_block_has() -> None:
+    text = smoothness_text(
+        {"u_psi_sign_changes_per_min": 12.345, "u_psi_at_limit_share": 0.25, "path_ratio_max": None}
+    )
+    assert text.splitlines() == ["u_psi sign changes / veh-min: 12.3", "u_psi at its limit: 25.0%"]
 
 
 def test_snapshot_choice() -> None:
@@ -157,6 +176,22 @@ def test_distance_figure_draws_the_distances(tmp_path: Path) -> None:
     assert dbar.get_linestyle() == ":" and np.allclose(dbar.get_ydata(), 40.0)
 
 
+def test_controls_figure_shades_where_a_vehicle_avoided(tmp_path: Path) -> None:
+    _write_run(tmp_path / "r.rrd")
+    run = load_run(tmp_path / "r.rrd")
+    avoiding = avoiding_series(run)
+    np.testing.assert_array_equal(avoiding[:, 2], (run.times >= 5.0) & (run.times < 10.0))
+    assert not avoiding[:, [0, 1, 3]].any()
+    fig = plot_controls(run, {"turn_rate_rms_rps": 0.5})
+    u_psi, u_v, count = fig.axes[:3]
+    for ax in (u_psi, u_v, count):
+        (span,) = ax.patches  # one avoidance phase, from its first tick to the tick after it
+        assert span.get_x() == pytest.approx(5.0) and span.get_width() == pytest.approx(5.0)
+    np.testing.assert_array_equal(count.get_lines()[0].get_ydata(), avoiding.sum(axis=1))
+    assert "turn rate flown, RMS [rad/s]: 0.50" in fig.texts[0].get_text()
+    assert not plot_controls(run).texts  # no block, no text
+
+
 def _assert_png(path: Path) -> None:
     data = path.read_bytes()
     assert len(data) > 1000, path
@@ -176,6 +211,11 @@ def test_write_figures_writes_every_png(tmp_path: Path) -> None:
                         "scenario": "s1_n3",
                         "seed": s,
                         "mpc_solve_ms": {"p50": 0.2, "p99": 0.5, "max": 0.9},
+                        "recording": f"s1_n3-seed{s}.rrd",
+                        "smoothness": {
+                            "u_psi_sign_changes_per_min": 10.0 + s,
+                            "path_ratio_max": None,
+                        },
                     }
                     for s in (0, 1)
                 ],
@@ -200,7 +240,7 @@ def test_write_figures_writes_every_png(tmp_path: Path) -> None:
         f"{run}_{fig}.png"
         for run in ("s1_n3-seed0", "s1_n3-seed1")
         for fig in ("trajectories", "snapshots", "distances_uav1", "d_mean", "controls")
-    } | {"solve_time_histogram.png", "packing_density.png"}
+    } | {"solve_time_histogram.png", "smoothness.png", "packing_density.png"}
     names = {p.name for p in written}
     assert expected <= names
     assert "s1_n3-seed0_distances_uav4.png" in names  # the last UAV

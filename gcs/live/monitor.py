@@ -51,6 +51,8 @@ class DiagLog:
     inaccurate_ticks: int = 0
     slack_by_id: Counter[int] = field(default_factory=Counter)
     fallback_by_id: Counter[int] = field(default_factory=Counter)
+    safety_overrides_by_id: dict[int, int] = field(default_factory=dict)
+    """Each agent's own count of setpoints its safety layer replaced (the latest it sent)."""
     fresh: deque[wire.DiagMessage] = field(default_factory=lambda: deque(maxlen=FRESH_DIAGS_MAX))
     """Every diag not yet recorded (`take_fresh`)."""
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -59,6 +61,8 @@ class DiagLog:
         with self.lock:
             self.latest[diag.id] = (diag, now)
             self.fresh.append(diag)
+            overrides = self.safety_overrides_by_id.get(diag.id, 0)
+            self.safety_overrides_by_id[diag.id] = max(overrides, diag.safety_overrides)
             if diag.status != "guiding":
                 return
             self.solver_ms.append(diag.solver_ms)
@@ -97,6 +101,7 @@ def diag_values(diag: wire.DiagMessage) -> dict[str, float]:
         "active_constraints": float(diag.active_constraints),
         "visible_neighbours": float(len(diag.visible_neighbours)),
         "missed_deadlines": float(diag.missed_deadlines),
+        "safety_override": float(diag.overridden),
     }
 
 

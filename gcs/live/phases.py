@@ -4,11 +4,14 @@ wall time is read on the run's clock."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 
 from agent.bus import wire
+from agent.guidance.tick import Mission
+from agent.mission import MissionSpec
 from gcs.live.state import LiveRun, Outcome
 
 MISSION_REPEAT_S = 1.0
@@ -112,7 +115,10 @@ def flight_step(run: LiveRun) -> Outcome | None:
     if tick < run.ticks:
         return None
     run.skipped_ticks += tick - run.ticks
-    run.time_s = tick * dt
+    previous_s, run.time_s = run.time_s, tick * dt
+    for change in run.scenario.obstacle_changes_s:
+        if previous_s < change <= run.time_s:
+            report_obstacles(run, change)
     run.ticks = tick + 1
     run.observe(positions, moved, tick=True)
     run.recorder.log_frame(run.frame(positions))
@@ -121,10 +127,24 @@ def flight_step(run: LiveRun) -> Outcome | None:
         run.arrived_at = run.time_s
         run.reason = f"centroid within {radius:.0f} m of the target"
         return "arrived"
+    if stuck := [k for k in run.ids if run.status.get(k) == "blocked"]:
+        run.reason = f"vehicle(s) {stuck} found no way left to the target"
+        return "blocked"
     if run.time_s >= run.scenario.duration_s:
         run.reason = f"duration {run.scenario.duration_s:.0f} s reached"
         return "timeout"
     return None
+
+
+def report_obstacles(run: LiveRun, at_s: float) -> None:
+    """Republish the mission with the obstacles known from `at_s` on (one reported in flight):
+    the agents take it as an update of the mission they fly."""
+    spec = MissionSpec.from_scenario(run.scenario)
+    known = Mission(spec.mission.target, run.scenario.obstacles_at(at_s))
+    update = dataclasses.replace(spec, mission=known).to_wire()
+    run.bus.put_raw(wire.mission_key(run.launcher.swarm), wire.encode_mission(update))
+    run.event(f"obstacle map updated: {known.obstacles.shape[0]} obstacles", level="WARN")
+    run.say(f"{run.stamp()} obstacle map updated: {known.obstacles.shape[0]} obstacles")
 
 
 def end_run(run: LiveRun, outcome: Outcome) -> None:
@@ -138,9 +158,10 @@ def end_run(run: LiveRun, outcome: Outcome) -> None:
     level = "INFO" if outcome == "arrived" else "WARN"
     run.event(f"mission ended: {outcome} ({run.reason})", level=level)
     run.say(f"{run.stamp()} mission ended: {outcome} ({run.reason}); holding every vehicle")
-    command = wire.CommandMessage("hold" if outcome == "arrived" else "abort")
+    # Blocked vehicles hold where they stopped, short of the obstacle: never sent home through it.
+    command = wire.CommandMessage("hold" if outcome in ("arrived", "blocked") else "abort")
     run.bus.put_raw(wire.command_key(run.launcher.swarm), wire.encode_command(command))
     deadline = run.clock() + ABORT_CONFIRM_S
-    flying = ("guiding", "arrived", "ready")
+    flying = ("guiding", "arrived", "ready")  # a blocked agent already holds its vehicle
     while run.clock() < deadline and any(run.status.get(k) in flying for k in run.ids):
         run.pump()

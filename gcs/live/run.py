@@ -23,7 +23,7 @@ from gcs.live.monitor import DiagFeed, DiagLog
 from gcs.live.phases import end_run, fly
 from gcs.live.state import LiveRun, Outcome, StopError, StopRequest
 from gcs.live.watch import MavlinkWatch
-from gcs.metrics import RunMetrics
+from gcs.metrics import CommandLimits, RunMetrics
 from gcs.record import RunRecorder, SinkFactory, default_blueprint
 from gcs.sim import mission_geometry
 from gcs.summary import RunSummary, run_summary
@@ -196,9 +196,14 @@ def _summary(
             qp_inaccurate_ticks=diags.inaccurate_ticks,
             solver_ms=list(diags.solver_ms),
             tick_ms=list(diags.tick_ms),
+            limits=_command_limits(scenario, run),
         )
     summary["real_time_factor"] = sim_time / max(wall, 1e-9)
     summary["outcome"], summary["reason"] = outcome, reason
+    with diags.lock:
+        summary["safety_overrides"] = sum(diags.safety_overrides_by_id.values())
+    if run is not None:
+        summary["blocked"] = sorted(k for k in run.ids if run.status.get(k) == "blocked")
     summary["recording"], summary["speedup"] = "run.rrd", speedup
     if run is not None and run.vehicle_models:
         summary["vehicle_models"] = {
@@ -210,6 +215,23 @@ def _summary(
             for k, m in sorted(run.vehicle_models.items())
         }  # fmt: skip
     return summary
+
+
+def _command_limits(scenario: Scenario, run: LiveRun | None) -> CommandLimits:
+    """The command bounds each agent flew by (rows of `run.ids`): the mission's, within the
+    acceleration of the agent's vehicle model as it published it (the mission's alone for an
+    agent not heard)."""
+    if run is None or not run.ids:
+        return CommandLimits.of(scenario.params)
+    models = run.vehicle_models
+    return CommandLimits.stacked(
+        [
+            CommandLimits.of(scenario.params, models[k].accel_max_mps2)
+            if k in models
+            else CommandLimits.of(scenario.params)
+            for k in run.ids
+        ]
+    )
 
 
 @contextlib.contextmanager

@@ -15,18 +15,22 @@ import numpy as np
 
 from agent.bus import Bus, wire
 from agent.bus.session import VehicleSubscription
+from agent.guidance.geometry import heading_vector
 from agent.guidance.saa import d_mean, swarm_topology
 from agent.scenario import Scenario
 from gcs.live.monitor import Alert, Alerts, DiagFeed, DiagLog, diag_values, lost_link
 from gcs.live.table import status_table
 from gcs.live.watch import MavlinkWatch
 from gcs.metrics import RunMetrics
-from gcs.record import RunRecorder
+from gcs.record import SAFETY_OVERRIDE_EVENT, RunRecorder
 from gcs.sim import PHYSICS_SUBSTEP_S, FloatArray
 from gcs.trace import SwarmFrame
 
-Outcome = Literal["arrived", "aborted", "collision", "lost_vehicle", "timeout", "failed"]
-"""How a run ended; "failed": the swarm could not be started (fleet or bus)."""
+Outcome = Literal[
+    "arrived", "aborted", "collision", "lost_vehicle", "timeout", "failed", "blocked"
+]
+"""How a run ended; "failed": the swarm could not be started (fleet or bus); "blocked": a
+vehicle found no way left to the target and held."""
 
 STATUS_EVERY_S = 1.0
 CONTACT_CHECK_MS = round(1000.0 * PHYSICS_SUBSTEP_S)
@@ -103,6 +107,8 @@ class LiveRun:
     _pending: list[tuple[int, str, int | None, str]] = field(default_factory=list)
     """Events before t = 0: (vehicle time ms, text, agent id, level), recorded at the go."""
     _last_print: float = -math.inf
+    _overriding: dict[int, bool] = field(default_factory=dict)
+    """Whether each agent's latest diag said its safety layer overrode the MPC."""
 
     @property
     def ids(self) -> list[int]:
@@ -211,6 +217,7 @@ class LiveRun:
         slack = np.zeros(n, dtype=bool)
         fallback = np.zeros(n, dtype=bool)
         command = np.full((n, 2), np.nan)
+        avoiding = np.zeros(n, dtype=bool)
         current = self.diags.current(self.clock())
         for row, k in enumerate(self.ids):
             if k not in current:
@@ -222,8 +229,10 @@ class LiveRun:
             slack[row], fallback[row] = diag.slack_used, diag.fallback
             if diag.status == "guiding":  # otherwise no command was flown this tick
                 command[row] = diag.command
+                avoiding[row] = diag.active_constraints > 0
         vehicles = [self.watch.vehicles[k] for k in self.ids]
         headings = np.array([v.heading for v in vehicles])
+        speeds = np.array([v.speed for v in vehicles])
         swarm_d_mean = d_mean(positions, topology)
         self.metrics.observe_tick(
             self.time_s,
@@ -233,10 +242,15 @@ class LiveRun:
             topology.n_subswarms,
             swarm_d_mean,
         )
+        # The velocity flown: speed and course as the vehicle reports them (GLOBAL_POSITION_INT)
+        velocities = speeds[:, None] * heading_vector(headings)
+        self.metrics.observe_flight(
+            self.time_s, positions, velocities, command[:, 0], command[:, 1], avoiding
+        )
         self.last_frame = SwarmFrame(
             time_s=self.time_s,
             positions=positions,
-            speeds=np.array([v.speed for v in vehicles]),
+            speeds=speeds,
             headings=headings,
             u_speed=command[:, 0],  # each agent's latest (u_V, u_psi), from its diag
             u_heading=command[:, 1],
@@ -259,6 +273,9 @@ class LiveRun:
             t = (diag.time_boot_ms - self.t0_ms) / 1000.0
             if t >= 0.0:
                 self.recorder.log_diag(t, diag.id, diag_values(diag))
+            if diag.overridden and not self._overriding.get(diag.id, False):
+                self.event(SAFETY_OVERRIDE_EVENT, diag.id, level="WARN")
+            self._overriding[diag.id] = diag.overridden
 
     def _alert(self, changes: list[Alert]) -> None:
         """Record and say each alert that started or cleared."""

@@ -9,7 +9,8 @@ layers are written:
   the vehicles (one named line each in a plot), the distances one entity of every pair
   (`distances/pairs`) or, for a large swarm, of each vehicle's nearest neighbour
   (`distances/nearest`). A live run adds each agent's own diagnostics, `diag/<series>/<id>`
-  (`DIAG_SERIES`), on the time of the agent's tick rather than the GCS's;
+  (`DIAG_SERIES`), on the time of the agent's tick rather than the GCS's (the in-process
+  simulator, each agent's `active_constraints`);
 - for tools: `trace/mission` (static) and `trace/frame` (one row per tick), the `SwarmFrame`
   fields in float64, so `load_run` gives back exactly what was logged (the viewer layer stores
   positions as float32); `load_run` reads the `diag/` series back too.
@@ -29,6 +30,7 @@ from gcs.record.schema import (
     PAIRS_PATH,
     PER_VEHICLE_SERIES,
     PREDICTED_PATH,
+    SAFETY_OVERRIDE_EVENT,
     SUBSWARM_COLORS,
     TIMELINE,
     VEHICLES_PATH,
@@ -45,6 +47,7 @@ __all__ = [
     "PAIRS_PATH",
     "PER_VEHICLE_SERIES",
     "PREDICTED_PATH",
+    "SAFETY_OVERRIDE_EVENT",
     "SUBSWARM_COLORS",
     "TIMELINE",
     "VEHICLES_PATH",

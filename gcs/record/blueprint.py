@@ -8,7 +8,8 @@ import rerun.blueprint as rrb
 def default_blueprint(*, live: bool = False) -> rrb.Blueprint:
     """Map on the left; d_mean, distances and solver health on the right; the rest in tabs, so
     `rerun run.rrd` opens ready to read. live: solver health from the agents' own diagnostics
-    (and no controls tab: agents do not publish their command); else from the simulator's."""
+    (and no controls tab: agents do not publish their command); else from the simulator's,
+    with the threats each agent constrained (the one diagnostic the simulator records)."""
     source = "diag" if live else "solver"
     health: list[rrb.TimeSeriesView] = [
         rrb.TimeSeriesView(origin=f"{source}/solve_ms", name="MPC solve ms"),
@@ -28,6 +29,7 @@ def default_blueprint(*, live: bool = False) -> rrb.Blueprint:
         health += [
             rrb.TimeSeriesView(origin="controls/u_heading", name="u_psi"),
             rrb.TimeSeriesView(origin="controls/u_speed", name="u_V"),
+            rrb.TimeSeriesView(origin="diag/active_constraints", name="Active constraints"),
         ]
     health.append(rrb.TimeSeriesView(origin="state/speed", name="Speed"))
     return rrb.Blueprint(

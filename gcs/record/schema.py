@@ -51,10 +51,15 @@ DIAG_SERIES = (
     "active_constraints",
     "visible_neighbours",
     "missed_deadlines",
+    "safety_override",
 )
 """An agent's per-tick diagnostics as recorded by a live run (`log_diag`): MPC solve and whole
-tick time (ms), slack used and fallback flown (0/1), threats constrained, visible neighbours
-and missed deadlines so far (counts)."""
+tick time (ms), slack used, fallback flown and the obstacle safety layer's override (0/1),
+threats constrained, visible neighbours and missed deadlines so far (counts). The in-process
+simulator records `active_constraints` and `safety_override` (the rest is in its frames)."""
+
+SAFETY_OVERRIDE_EVENT = "safety layer overrides the MPC: braking short of an obstacle"
+"""The event recorded when a vehicle's safety layer starts replacing its MPC's setpoints."""
 
 VEHICLES_PATH = "world/uav"
 """The vehicles on the map: one instance each, in the row order of the frames."""
