@@ -16,6 +16,7 @@ import numpy as np
 
 from agent.guidance.mpc import TrackingMpc
 from agent.guidance.route import ObstacleMap, RouteStep, obstacle_map
+from agent.guidance.saa import swarm_topology
 from agent.guidance.safety import StoppingModel, safe_setpoint
 from agent.guidance.setpoint import SetpointShaper
 from agent.guidance.tick import Mission, TickResult, agent_tick
@@ -145,7 +146,9 @@ class Guidance:
             np.linalg.norm(fresh.mean(axis=0) - self.spec.mission.target)
             <= self.spec.arrival_radius_m
         )
-        route = self.world.step(positions[0])
+        topology = swarm_topology(positions, self.spec.mission.obstacles)
+        group = positions[np.concatenate(([0], topology.visible_neighbours(0)))]
+        route = self.world.step_with(positions[0], group.mean(axis=0))
         self._watch_progress(route, int(peers.positions.shape[0]))
         if self.blocked:
             return self._hold(own, arrived, route)
@@ -153,7 +156,7 @@ class Guidance:
         try:
             result = agent_tick(
                 0, positions, speeds, headings, self.spec.mission, self.mpc,
-                setpoint_velocity=base, waypoint=route.waypoint,
+                topology=topology, setpoint_velocity=base, waypoint=route.waypoint,
             )  # fmt: skip
         except Exception:
             # The MPC has its own fallback for an infeasible QP; this is for anything else.

@@ -137,6 +137,10 @@ def tuned_for(params: GuidanceParams, response: VelocityResponse) -> GuidancePar
         params,
         k_repulsive=params.k_repulsive * scale,
         k_attractive=params.k_attractive * scale,
+        # A lagging vehicle's loop already smooths its turns; the heading inertia on top of the
+        # scaled field slowed its reaction to neighbours below what its late response needs
+        # (issue 11: UAV contacts on the SITL vehicle at every c tried, 0.15 to 1).
+        heading_inertia=params.heading_inertia if response.lag_s <= 0.0 else 0.0,
         velocity_lag_s=response.lag_s,
         accel_tangential_max_mps2=min(params.accel_tangential_max_mps2, accel),
         accel_tangential_min_mps2=max(params.accel_tangential_min_mps2, -accel),

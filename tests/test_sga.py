@@ -24,7 +24,7 @@ from agent.guidance.sga import (
 from tests.support.strategies import FloatArray, angles, points, property_settings
 
 PROPERTY = property_settings(max_examples=200)
-PARAMS = GuidanceParams()
+PARAMS = GuidanceParams(heading_inertia=0.0)  # eqs. 7-8 as printed; the inertia: see the end
 D_BAR = PARAMS.desired_distance_m
 ORIGIN = np.zeros(2)
 FAR_EAST = np.array([10_000.0, 0.0])
@@ -288,3 +288,69 @@ def test_reference_trajectory_integrates_the_demanded_velocity(
         np.diff(reference[:, :2], axis=0), dt * reference[:-1, 2:], rtol=1e-9, atol=1e-9
     )
     np.testing.assert_allclose(reference[-1, :2], own + n_p * dt * velocity, atol=1e-8)
+
+
+# ---------------------------------------------------------------- eq. 8, continuity
+
+SMOOTH = GuidanceParams()
+PAPER_EQ8 = PARAMS
+
+
+def _formed_mesh_neighbour() -> float:
+    """Distance of a neighbour dead ahead whose repulsion cancels the target pull exactly:
+    k1 (d_bar / d - 1) = k_Target, the state of a vehicle held in its slot of a formed mesh."""
+    return D_BAR / (1.0 + PARAMS.k_target / PARAMS.k_repulsive)
+
+
+def test_paper_eq8_swings_when_the_field_cancels_and_the_inertia_does_not() -> None:
+    """Gamma_i = 0 with the neighbour 1 cm nearer or farther: eq. 8 as printed reverses the
+    demanded heading (pi apart); with the heading inertia it does not move."""
+    d = _formed_mesh_neighbour()
+    headings = {}
+    for params in (PAPER_EQ8, SMOOTH):
+        near = guidance_demand(ORIGIN, 0.0, polar(d - 0.01, 0.0)[None], FAR_EAST, params)
+        far = guidance_demand(ORIGIN, 0.0, polar(d + 0.01, 0.0)[None], FAR_EAST, params)
+        headings[params.heading_inertia] = abs(float(wrap_angle(near.heading - far.heading)))
+    assert headings[0.0] == pytest.approx(math.pi)
+    assert headings[1.0] < 1e-9
+
+
+def test_inertia_keeps_a_balanced_field_on_the_own_heading() -> None:
+    """Gamma_i = 0: the demand is the own heading (what eq. 8's fallback did only at exactly 0)."""
+    d = _formed_mesh_neighbour()
+    demand = guidance_demand(ORIGIN, 0.4, polar(d, 0.0)[None], FAR_EAST, SMOOTH)
+    # The ramp weighs the neighbour by 1 - 0.4/pi now, so the field is not exactly balanced.
+    assert abs(float(wrap_angle(demand.heading - 0.4))) < math.radians(1.0)
+
+
+@PROPERTY
+@given(
+    heading=angle,
+    seed=st.integers(0, 2**32 - 1),
+    k=st.integers(1, 6),
+    target_bearing=angle,
+    nudge=st.floats(-1.0, 1.0),
+)
+def test_demanded_heading_moves_a_bounded_angle_when_the_inputs_move_a_little(
+    heading: float, seed: int, k: int, target_bearing: float, nudge: float
+) -> None:
+    """Moving every neighbour by up to 1 cm and the own heading by up to 0.1 deg moves the
+    demanded heading by at most 1 deg, wherever the paper's Gamma_i does not point behind the
+    vehicle (where it does, a turn through the back is a choice of side, not a small move).
+
+    Bound: with Gamma . h >= 0, |Gamma + c h| >= c, so the direction moves by at most
+    asin(|delta Gamma + c delta h| / c); for neighbours 20-120 m away a 1 cm move changes each
+    gamma_ij by < 0.01 (|d gamma / d x| < 0.7 per m) and the 0.1 deg term adds c * 1.7e-3."""
+    rng = np.random.default_rng(seed)
+    distance = rng.uniform(20.0, 120.0, size=k)
+    bearing = rng.uniform(-math.pi, math.pi, size=k)
+    others = distance[:, None] * np.column_stack((np.cos(bearing), np.sin(bearing)))
+    target = polar(1_000.0, target_bearing)
+    paper = guidance_demand(ORIGIN, heading, others, target, PAPER_EQ8)
+    assume(math.cos(paper.heading - heading) >= 0.0)  # Gamma_i . h >= 0
+    moved = others + rng.uniform(-0.01, 0.01, size=others.shape) / math.sqrt(2.0)
+    turned = heading + nudge * math.radians(0.1)
+    before = guidance_demand(ORIGIN, heading, others, target, SMOOTH)
+    after = guidance_demand(ORIGIN, turned, moved, target, SMOOTH)
+    assert abs(float(wrap_angle(after.heading - before.heading))) <= math.radians(1.0)
+    assert abs(after.speed - before.speed) <= 0.05

@@ -5,6 +5,7 @@ draws it."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Mapping
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 
 from agent.bus import wire
-from agent.scenario import load_scenario
+from agent.scenario import load_scenario, scenario_dir
 from gcs.cli import main
 from gcs.figures import avoiding_series, plot_controls
 from gcs.live import AgentProcesses, DiagLog, LiveRun, MavlinkWatch
@@ -183,3 +184,21 @@ def test_a_sim_run_writes_the_block_and_figures_draw_it(tmp_path: Path) -> None:
     figures = out / "figures"
     for name in ("smoothness.png", f"{Path(row['recording']).stem}_controls.png"):
         assert (figures / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+def test_ten_vehicles_fly_without_command_chatter() -> None:
+    """The chatter of issue 11 (u_psi bang-banging at its limits, 61 sign changes per
+    vehicle-minute on s1_n10 with the paper's eq. 8) must not return: the first 60 s of s1_n10
+    seed 0, the mesh forming and then flying, on the ideal vehicle."""
+    scenario = load_scenario(scenario_dir() / "s1_n10.toml")
+    short = dataclasses.replace(scenario, duration_s=60.0)
+    smooth = simulate(short, 0).summary["smoothness"]
+    assert smooth["u_psi_sign_changes_per_min"] is not None
+    assert smooth["u_psi_sign_changes_per_min"] <= 8.0, smooth
+    assert smooth["turn_rate_rms_rps"] is not None and smooth["turn_rate_rms_rps"] <= 0.35, smooth
+    paper = dataclasses.replace(
+        short, params=dataclasses.replace(short.params, heading_inertia=0.0)
+    )
+    rough = simulate(paper, 0).summary["smoothness"]["u_psi_sign_changes_per_min"]
+    assert rough is not None and rough > 3.0 * smooth["u_psi_sign_changes_per_min"]

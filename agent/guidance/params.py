@@ -74,6 +74,12 @@ class GuidanceParams:
     ahead_blend_deg: float = 90.0
     """Half-width of the ramp that smooths the ahead/behind operator of eq. 6 around the beam;
     0 is the paper's step (which makes a neighbour abeam flip the demand every tick)."""
+    heading_inertia: float = 1.0
+    """c: eq. 8 takes the direction of Gamma_i + c h_i, h_i the own heading's unit vector. In a
+    formed mesh the swarm and target terms of Gamma_i nearly cancel and the direction of the
+    small remainder swings from tick to tick (turn-rate command bang-banging at its limits);
+    with c the demand stays on the heading there and turns with the field elsewhere, a bounded
+    move of the demand for a small move of the inputs. 0 is the paper's eq. 8."""
     turn_radius_min_m: float = 0.0
     """Minimum turn radius r_i of eq. 20; 0 disables it (a multicopter can turn in place)."""
     speed_polygon_sides: int = 8
@@ -140,6 +146,7 @@ class GuidanceParams:
             "speed_slack_weight",
             "slack_quadratic_weight",
             "ahead_blend_deg",
+            "heading_inertia",
             "velocity_lag_s",
             "actuation_delay_s",
         )

@@ -207,6 +207,25 @@ class ObstacleMap:
             return RouteStep(position.copy(), math.inf, direct=False)
         return RouteStep(first, remaining, direct=False)
 
+    def step_with(self, position: FloatArray, group_centre: FloatArray) -> RouteStep:
+        """Where the target term of a vehicle at `position` points when it flies with the
+        neighbours whose centre (its own position included) is `group_centre`: the first corner
+        of the group's way, seen from the centre, so that neighbours pass a wall or leave a
+        trap on the same side (each its own way, they could split and the mesh's cohesion
+        then holds them in front of it), as long as the vehicle itself sees that corner;
+        otherwise, and wherever its own straight way is open, its own step. `remaining_m` is
+        always the vehicle's own way."""
+        own = self.step(position)
+        if own.direct or own.blocked:
+            return own
+        group = self.step(np.asarray(group_centre, dtype=np.float64).reshape(2))
+        if group.direct or group.blocked:
+            return own
+        radii = self._radii_seen_from(position)
+        if not self._clear(position[None, :], group.waypoint[None, :], radii)[0]:
+            return own
+        return RouteStep(group.waypoint, own.remaining_m, direct=False)
+
     def _first_hop(self, position: FloatArray) -> tuple[FloatArray | None, float]:
         nodes, to_target, _ = self._graph()
         radii = self._radii_seen_from(position)

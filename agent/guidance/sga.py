@@ -94,6 +94,8 @@ def guidance_demand(
     swarm_term = (ahead @ gamma / count) if count else np.zeros(2)
     target_term = params.k_target * unit(target - own_position, np.zeros(2))
     direction = swarm_term + target_term  # Gamma_i, eq. 7
+    # Eq. 8 on Gamma_i + c h_i: continuous where Gamma_i nearly cancels (params.heading_inertia).
+    direction = direction + params.heading_inertia * heading_vector(own_heading)
     if np.linalg.norm(direction) > 1e-9:
         heading = float(np.arctan2(direction[1], direction[0]))
     else:
