@@ -26,8 +26,8 @@ from agent.peers import PeerView
 log = logging.getLogger(__name__)
 
 PROGRESS_WINDOW_S = 60.0
-"""A vehicle whose way to the target has not shortened by PROGRESS_MIN_M over this long, while
-still far from it, is blocked (a peer parked in the only gap, a trap the route cannot see)."""
+"""A vehicle on a detour whose way to the target has not shortened by PROGRESS_MIN_M over this
+long, while still far from it, is blocked (a peer parked in the only gap of a wall)."""
 PROGRESS_MIN_M = 10.0
 
 
@@ -117,20 +117,20 @@ class Guidance:
 
     def _watch_progress(self, route: RouteStep, peers: int) -> None:
         """Sticky: a vehicle that found itself blocked holds until its mission changes."""
+        if self.blocked:
+            return
         if route.blocked:
-            if not self.blocked:
-                log.warning("agent %d: no way to the target is left; holding", self.agent_id)
+            log.warning("agent %d: no way to the target is left; holding", self.agent_id)
             self.blocked = True
             return
         self._progress.append(route.remaining_m)
         p = self.spec.params
         far = self.spec.arrival_radius_m + p.desired_distance_m * math.sqrt(peers + 1)
         full = len(self._progress) == self._progress.maxlen
-        if (
-            full
-            and route.remaining_m > far
-            and self._progress[0] - route.remaining_m < PROGRESS_MIN_M
-        ):
+        stalled = full and self._progress[0] - route.remaining_m < PROGRESS_MIN_M
+        # Only on a detour: where the straight way is open the field is the paper's, and a slow
+        # passage (a swarm queueing through a channel) is its to resolve, or to time out.
+        if stalled and not route.direct and route.remaining_m > far:
             log.warning(
                 "agent %d: no progress to the target in %.0f s; holding", self.agent_id,
                 PROGRESS_WINDOW_S,
