@@ -156,7 +156,8 @@ class Guidance:
         try:
             result = agent_tick(
                 0, positions, speeds, headings, self.spec.mission, self.mpc,
-                topology=topology, setpoint_velocity=base, waypoint=route.waypoint,
+                topology=topology, setpoint_velocity=base,
+                waypoint=None if route.direct else route.waypoint,
             )  # fmt: skip
         except Exception:
             # The MPC has its own fallback for an infeasible QP; this is for anything else.

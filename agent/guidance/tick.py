@@ -6,6 +6,7 @@ touches sockets or clocks.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,7 +70,8 @@ def agent_tick(
     passed when it was built from exactly these positions; otherwise it is computed.
     `setpoint_velocity`: the velocity setpoint the own vehicle is following, for an MPC that
     models its velocity lag. `waypoint`: where the field's target term points (the first
-    corner of the way round a wall, `agent.guidance.route`); None: the target (the paper).
+    corner of the way round a wall, `agent.guidance.route`, flown without heading inertia); None:
+    the target (the paper's target term).
     """
     params = mpc.params
     if topology is None:
@@ -93,8 +95,12 @@ def agent_tick(
     own_position = ahead[own_row]
 
     neighbours = topology.visible_neighbours(own_row)
-    goal = mission.target if waypoint is None else waypoint
-    demand = guidance_demand(own_position, heading, ahead[neighbours], goal, params)
+    goal, field_params = mission.target, params
+    if waypoint is not None:
+        # On a detour the target term must be able to turn the vehicle round (out of a U, back
+        # along a wall): the heading inertia, which holds a formed mesh's cruise, is off.
+        goal, field_params = waypoint, dataclasses.replace(params, heading_inertia=0.0)
+    demand = guidance_demand(own_position, heading, ahead[neighbours], goal, field_params)
     reference = reference_trajectory(own_position, demand, params)
 
     others = np.arange(positions.shape[0]) != own_row
