@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
-from agent.bus import BusConfigError, settings_from_flags, wire
+from agent.bus import BusConfigError, add_bus_flags, settings_from_args, wire
 from agent.guidance.params import MAX_ACTUATION_DELAY_S, ConfigError
 from agent.loop import Agent, AgentConfig
 from agent.mavlink.link import LinkError
@@ -63,21 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
         "mission taken from the bus, so the whole swarm starts together)",
     )
     p.add_argument("--swarm", default="default", help="swarm name (Zenoh key prefix chunk)")
-    p.add_argument(
-        "--zenoh-mode",
-        choices=("peer", "client"),
-        default=None,
-        help="peer (the default unless --zenoh-config says otherwise; no router needed on one "
-        "machine) or client through a zenohd router",
-    )
-    p.add_argument(
-        "--zenoh-connect", action="append", metavar="EP", help="endpoint to connect to, "
-        "e.g. tcp/10.0.0.2:7447 (repeatable); explicit endpoints turn multicast scouting off",
-    )  # fmt: skip
-    p.add_argument(
-        "--zenoh-listen", action="append", metavar="EP", help="endpoint to listen on (repeatable)"
-    )
-    p.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh JSON5 config file")
+    add_bus_flags(p)
     p.add_argument(
         "--abort-action",
         choices=("hold", "rtl", "land"),
@@ -174,13 +160,9 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         except ConfigError as exc:
             raise CliError(f"--mission: {exc}") from None
     try:
-        bus = settings_from_flags(
-            args.zenoh_mode, args.zenoh_listen, args.zenoh_connect, args.zenoh_config
-        )
+        bus = settings_from_args(args)
     except BusConfigError as exc:
         raise CliError(str(exc)) from None
-    if args.zenoh_config is not None and not args.zenoh_config.is_file():
-        raise CliError(f"--zenoh-config {args.zenoh_config}: no such file")
     return AgentConfig(
         agent_id=args.id,
         connection=args.mavlink,

@@ -44,7 +44,7 @@ import threading
 import time
 import uuid
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -57,7 +57,7 @@ from agent.bus.session import SwarmEmulator
 from agent.mavlink.codec import dialect
 from agent.mavlink.messages import STREAMED
 from agent.scenario import Scenario, initial_states, load_scenario
-from gcs.launch import free_port
+from gcs.launch import JoinedSwarm, free_port
 from gcs.live import (
     GCS_BUS_ID,
     DiagFeed,
@@ -278,20 +278,6 @@ class CountingDiagLog(DiagLog):
         super().add(diag, now)
 
 
-class NoAgents:
-    """The run's `AgentProcesses`: the agents here are emulated, not processes."""
-
-    def __init__(self, swarm: str) -> None:
-        self.swarm = swarm
-        self.agents: Mapping[int, subprocess.Popen[bytes]] = {}
-
-    def start_agents(self, target_systems: dict[int, int] | None = None) -> None:
-        pass
-
-    def exited(self) -> list[int]:
-        return []
-
-
 # --- the GCS's flight loop ----------------------------------------------------------------------
 
 
@@ -437,7 +423,7 @@ def run_bench(args: argparse.Namespace) -> int:
         recorder.log_mission(mission_geometry(scenario))
         run = LiveRun(
             scenario=scenario,
-            launcher=NoAgents(swarm),
+            launcher=JoinedSwarm(swarm),  # emulated agents: no processes
             bus=bus,
             watch=watch,
             diags=diags,

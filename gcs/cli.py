@@ -25,11 +25,11 @@ import tomllib
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tqdm import tqdm
 
-from agent.bus import wire
+from agent.bus import BusConfigError, add_bus_flags, settings_from_args, wire
 from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass
 from agent.scenario import (
     AgentOptions,
@@ -39,6 +39,9 @@ from agent.scenario import (
     refused_agent_arg,
 )
 from gcs.summary import RunSummary, aggregate
+
+if TYPE_CHECKING:
+    from gcs.live import JoinSettings
 
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
@@ -208,12 +211,14 @@ def cmd_packing(args: argparse.Namespace) -> int:
 
 
 def cmd_certs(args: argparse.Namespace) -> int:
-    from agent.bus.access import GCS_MEMBER, agent_member
+    from agent.bus.access import GCS_MEMBER, ROUTER_MEMBER, agent_member
     from gcs.certs import make_swarm_certificates
 
     if not 0 <= args.agents <= wire.MAX_AGENT_ID:
         raise ConfigError(f"--agents must lie within [0, {wire.MAX_AGENT_ID}], got {args.agents}")
     members = [GCS_MEMBER, *(agent_member(k) for k in range(1, args.agents + 1)), *args.member]
+    if args.router:
+        members.append(ROUTER_MEMBER)
     try:
         configs = make_swarm_certificates(
             Path(args.out_dir), members, valid_days=args.days, hosts=args.hosts,
@@ -229,7 +234,42 @@ def cmd_certs(args: argparse.Namespace) -> int:
         f"swarm CA: {out / 'ca.pem'} (keep {out / 'ca-key.pem'} off the vehicles)\n"
         "each member: --zenoh-config <its .json5> with tls/HOST:PORT endpoints, e.g. "
         "swarm-agent --id 1 ... --zenoh-config agent-1.json5 --zenoh-listen tls/0.0.0.0:7447"
-    )
+        + (
+            "; through the router: swarm-gcs router --zenoh-config router.json5 --zenoh-listen "
+            "tls/0.0.0.0:7447, members with --zenoh-mode client --zenoh-connect tls/ROUTER:7447"
+            if args.router else ""
+        )
+    )  # fmt: skip
+    return EXIT_OK
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from gcs.router import serve
+
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise ConfigError("--duration must be a positive number of seconds")
+    try:
+        settings = settings_from_args(args)
+    except BusConfigError as exc:
+        raise ConfigError(str(exc)) from None
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    if args.duration is not None:
+        threading.Timer(args.duration, stop.set).start()
+
+    def opened(session: Any) -> None:
+        where = ", ".join(settings.listen) or f"the endpoints of {settings.config_file}"
+        print(f"router {session.zid()} routing the swarm's bus on {where}", flush=True)
+
+    try:
+        serve(settings, stop, opened)
+    except BusConfigError as exc:
+        raise ConfigError(str(exc)) from None
+    print("router stopped", flush=True)
     return EXIT_OK
 
 
@@ -254,6 +294,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     if any(not conn for conn in attach):
         raise ConfigError("--attach: an empty connection")
+    if not (math.isfinite(args.preflight_timeout) and args.preflight_timeout > 0.0):
+        raise ConfigError("--preflight-timeout must be a positive number of seconds")
+    join = _join_settings(args)
     sinks: SinkFactory | None = None
     if args.connect is not None:
         try:
@@ -276,7 +319,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     summary = run_live(
         scenario, args.seed, out_dir, args.speedup,
         status_out=status, attach=attach, autopilot=args.autopilot, extra_sinks=sinks,
-        finish=write,
+        finish=write, join=join, preflight_timeout_s=args.preflight_timeout,
     )  # fmt: skip
     code = LIVE_EXIT_CODES[summary["outcome"]]
     recording = out_dir / "run.rrd"
@@ -292,6 +335,40 @@ def cmd_run(args: argparse.Namespace) -> int:
         file=status,
     )
     return code
+
+
+def _join_settings(args: argparse.Namespace) -> JoinSettings | None:
+    """--join and the GCS's own bus flags; ConfigError where they are refused."""
+    from gcs.live import JoinSettings
+
+    bus_flags = [
+        flag for flag, value in (
+            ("--zenoh-mode", args.zenoh_mode), ("--zenoh-listen", args.zenoh_listen),
+            ("--zenoh-connect", args.zenoh_connect), ("--zenoh-config", args.zenoh_config),
+        ) if value is not None
+    ]  # fmt: skip
+    if args.join is None:
+        if bus_flags:
+            raise ConfigError(
+                f"{', '.join(bus_flags)} only with --join: the swarm the GCS starts itself "
+                "talks over loopback endpoints of its own"
+            )
+        return None
+    if args.attach is not None or args.agent_arg:
+        raise ConfigError(
+            "--join starts no process: --attach and --agent-arg belong to the agents on "
+            "the vehicles (give them on their own command lines)"
+        )
+    if not (args.zenoh_connect or args.zenoh_listen or args.zenoh_config):
+        raise ConfigError(
+            "--join needs a way onto the swarm's bus: --zenoh-connect ENDPOINT (an agent or "
+            "the router), --zenoh-listen ENDPOINT, or --zenoh-config FILE"
+        )
+    try:
+        wire.check_swarm_name(args.join)
+        return JoinSettings(args.join, settings_from_args(args))
+    except (ValueError, BusConfigError) as exc:
+        raise ConfigError(f"--join: {exc}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -356,6 +433,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--hosts", nargs="+", default=["localhost", "127.0.0.1"], metavar="HOST",
         help="names and addresses members are reached at (subject alternative names)",
     )  # fmt: skip
+    certs.add_argument(
+        "--router", action="store_true",
+        help="also a member 'router' for swarm-gcs router (its clients take every member's "
+        "puts from it; it checks each against the client's certificate)",
+    )  # fmt: skip
     certs.add_argument("--days", type=int, default=365, help="validity (default 365)")
     certs.add_argument("--overwrite", action="store_true", help="replace an existing CA")
     certs.add_argument(
@@ -369,6 +451,16 @@ def build_parser() -> argparse.ArgumentParser:
         "commands, agent-K only agent K's state and diagnostics)",
     )  # fmt: skip
     certs.set_defaults(handler=cmd_certs)
+
+    router = sub.add_parser(
+        "router", help="a Zenoh router for the swarm's bus (members join as its clients)"
+    )
+    add_bus_flags(router, with_mode=False)
+    router.add_argument(
+        "--duration", type=float, default=None, metavar="S",
+        help="stop after S seconds (default: run until Ctrl-C or SIGTERM)",
+    )  # fmt: skip
+    router.set_defaults(handler=cmd_router)
 
     run = sub.add_parser("run", help="fly a scenario live: sitl-fleet + swarm-agent processes")
     run.add_argument("scenario", help="scenario TOML file (see configs/scenarios/)")
@@ -406,6 +498,17 @@ def build_parser() -> argparse.ArgumentParser:
         "args (repeatable; write options as --agent-arg=--abort-action --agent-arg=land); "
         "the launcher's own --id, --mavlink, --swarm, --target-system, --mission and "
         "--zenoh-* are refused",
+    )  # fmt: skip
+    run.add_argument(
+        "--join", metavar="SWARM",
+        help="start no process: join the swarm of agents already running on their vehicles "
+        "under this swarm name (their --swarm), over the bus as the --zenoh-* flags say, and "
+        "fly the scenario's mission with them",
+    )  # fmt: skip
+    add_bus_flags(run)
+    run.add_argument(
+        "--preflight-timeout", type=float, default=120.0, metavar="S",
+        help="wall seconds for every vehicle to be heard and every agent ready (default 120)",
     )  # fmt: skip
     run.add_argument("--json", action="store_true", help="also print the summary on stdout")
     run.set_defaults(handler=cmd_run)

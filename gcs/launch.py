@@ -16,10 +16,11 @@ import signal
 import socket
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from agent import frames
+from agent.bus import wire
 from agent.scenario import Scenario, initial_states
 from sitl.process import FleetProcess
 
@@ -190,3 +191,20 @@ class SwarmLauncher:
 
     def log(self, k: int) -> str:
         return (self.workdir / f"agent{k}.log").read_text(errors="replace")
+
+
+class JoinedSwarm:
+    """The agents of a swarm the GCS joins (`swarm-gcs run --join`): started by hand or by a
+    service manager on each vehicle's companion computer, so the GCS starts, and ends, none of
+    them; it sees them only through the bus."""
+
+    def __init__(self, swarm: str) -> None:
+        self.swarm = wire.check_swarm_name(swarm)
+        self.agents: Mapping[int, subprocess.Popen[bytes]] = {}
+
+    def start_agents(self, target_systems: dict[int, int] | None = None) -> None:
+        """They are already running: there is nothing to start."""
+
+    def exited(self) -> list[int]:
+        """Not ours to watch: a silent agent shows as a vehicle lost on the bus instead."""
+        return []

@@ -276,6 +276,8 @@ def _sign_flips(command: FloatArray) -> BoolArray:
 
 def _at_bounds(value: FloatArray, low: float | FloatArray, high: float | FloatArray) -> BoolArray:
     """Where `value` (T, N) is within AT_LIMIT_TOLERANCE of its bound `low` (< 0) or `high`."""
+    if value.size == 0:  # no tick flown: per-vehicle bounds have nothing to broadcast onto
+        return np.zeros(value.shape, dtype=np.bool_)
     keep = 1.0 - AT_LIMIT_TOLERANCE
     return np.asarray(
         (value >= keep * np.asarray(high)) | (value <= keep * np.asarray(low)), dtype=np.bool_

@@ -39,7 +39,7 @@ from gcs.cli import (
     EXIT_TIMEOUT,
     main,
 )
-from gcs.launch import free_port, udp_client_address
+from gcs.launch import JoinedSwarm, free_port, udp_client_address
 from gcs.live import CONTACT_CHECK_MS, DiagLog, LiveRun, MavlinkWatch, packet_header
 from gcs.metrics import RunMetrics, obstacle_clearances
 from gcs.record import DIAG_SERIES, RunRecorder, load_run, verify_recording
@@ -210,7 +210,7 @@ def test_contact_checks_come_every_physics_step_of_vehicle_time_and_at_each_tick
     with RunRecorder(tmp_path / "run.rrd", recording_id="c") as recorder:
         recorder.log_mission(mission_geometry(scenario))
         bus: Any = None  # not used by the checks
-        run = LiveRun(scenario, _Agents(), bus, watch, DiagLog(), recorder, None, metrics)
+        run = LiveRun(scenario, JoinedSwarm("test"), bus, watch, DiagLog(), recorder, None, metrics)
         run.t0_ms = 1000
         apart = np.array([[0.0, 0.0], [30.0, 0.0], [0.0, 30.0]])
         touching = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 30.0]])
@@ -229,20 +229,6 @@ def test_contact_checks_come_every_physics_step_of_vehicle_time_and_at_each_tick
     assert checked == [1000, 1000 + step // 2 + 1, 1000 + 2 * step]
     assert metrics.collided_pairs == {(0, 1)}
     assert any("low separation" in text for _, _, text in load_run(tmp_path / "run.rrd").events)
-
-
-class _Agents:
-    """A run's `AgentProcesses` with no processes."""
-
-    def __init__(self) -> None:
-        self.swarm = "test"
-        self.agents: dict[int, subprocess.Popen[bytes]] = {}
-
-    def start_agents(self, target_systems: dict[int, int] | None = None) -> None:
-        pass
-
-    def exited(self) -> list[int]:
-        return []
 
 
 def test_bad_run_input_exits_2_with_a_message(

@@ -22,7 +22,7 @@ from gcs.cli import main
 from gcs.figures import avoiding_series, plot_controls
 from gcs.live import AgentProcesses, DiagLog, LiveRun, MavlinkWatch
 from gcs.live.run import _summary
-from gcs.metrics import RunMetrics, Smoothness
+from gcs.metrics import CommandLimits, RunMetrics, Smoothness
 from gcs.record import RunRecorder, load_run
 from gcs.sim import simulate
 from gcs.summary import RunSummary, aggregate, aggregate_smoothness
@@ -202,3 +202,12 @@ def test_ten_vehicles_fly_without_command_chatter() -> None:
     )
     rough = simulate(paper, 0).summary["smoothness"]["u_psi_sign_changes_per_min"]
     assert rough is not None and rough > 3.0 * smooth["u_psi_sign_changes_per_min"]
+
+
+def test_a_run_that_ended_before_its_first_tick_has_no_smoothness_to_report() -> None:
+    # A live run stopped in preflight: per-vehicle command bounds, but not one tick flown.
+    params = load_scenario(S1_N3).params
+    limits = CommandLimits.stacked([CommandLimits.of(params, accel) for accel in (2.0, 3.0, 4.0)])
+    block = RunMetrics(aircraft_radius=params.aircraft_radius_m).smoothness(limits)
+    assert block["vehicle_minutes"] == 0.0
+    assert all(v is None for k, v in block.items() if k != "vehicle_minutes"), block

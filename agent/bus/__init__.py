@@ -8,7 +8,9 @@ from agent.bus.session import MAX_QUEUED, Bus, DiagSubscription
 from agent.bus.settings import (
     BusConfigError,
     BusSettings,
+    add_bus_flags,
     parse_endpoints,
+    settings_from_args,
     settings_from_flags,
     zenoh_config,
 )
@@ -21,7 +23,9 @@ __all__ = [
     "DiagSubscription",
     "RateLimitedWarner",
     "StateFilter",
+    "add_bus_flags",
     "parse_endpoints",
+    "settings_from_args",
     "settings_from_flags",
     "zenoh_config",
 ]

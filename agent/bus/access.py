@@ -1,7 +1,9 @@
 """Who may publish what on the bus, derived from the wire schema's keys: Zenoh's
 ``access_control`` section for a swarm whose members are recognised by the common names of
 their certificates (`gcs.certs` makes them). The GCS alone publishes the mission and commands;
-``agent-<k>`` only agent k's state and diagnostics; any other member only subscribes."""
+``agent-<k>`` only agent k's state and diagnostics; the ``router`` forwards what its clients
+published (after checking each against its client's certificate); any other member only
+subscribes."""
 
 from __future__ import annotations
 
@@ -12,6 +14,10 @@ from agent.bus import wire
 
 GCS_MEMBER = "gcs"
 """The member whose certificate may publish the mission and commands."""
+ROUTER_MEMBER = "router"
+"""The member whose certificate a `swarm-gcs router` holds. Its clients see only the router's
+certificate on their link, so they take every member's puts from it; the router's own section
+checked each put against the certificate of the client it came from."""
 _AGENT_MEMBER = re.compile(r"agent-([1-9][0-9]{0,2})")
 """``agent-<k>``: the member that may publish agent k's state and diagnostics."""
 _ANY_SWARM = "*"
@@ -32,6 +38,9 @@ def member_publications(member: str) -> tuple[str, ...]:
     """The key expressions a member's certificate may publish on (see the module's docstring)."""
     if member == GCS_MEMBER:
         return (wire.mission_key(_ANY_SWARM), wire.command_key(_ANY_SWARM))
+    if member == ROUTER_MEMBER:
+        # Every key of a swarm: the mission key's parent, and all below it.
+        return (wire.mission_key(_ANY_SWARM).rsplit("/", 1)[0] + "/**",)
     match = _AGENT_MEMBER.fullmatch(member)
     if match is not None and wire.MIN_AGENT_ID <= int(match[1]) <= wire.MAX_AGENT_ID:
         agent_id = int(match[1])

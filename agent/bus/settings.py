@@ -3,6 +3,7 @@ control), checked before a session is opened. Explicit endpoints switch multicas
 
 from __future__ import annotations
 
+import argparse
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -11,7 +12,8 @@ from typing import Any, Literal
 
 import zenoh
 
-ZenohMode = Literal["peer", "client"]
+ZenohMode = Literal["peer", "client", "router"]
+"""A member is a peer or a client; only `swarm-gcs router` opens a session as a router."""
 
 
 class BusConfigError(ValueError):
@@ -33,8 +35,8 @@ class BusSettings:
     """A Zenoh JSON5 configuration file, read first; the fields above then override it."""
 
     def __post_init__(self) -> None:
-        if self.mode not in ("peer", "client", None):
-            raise BusConfigError(f"zenoh mode must be peer or client, got {self.mode!r}")
+        if self.mode not in ("peer", "client", "router", None):
+            raise BusConfigError(f"zenoh mode must be peer, client or router, got {self.mode!r}")
         if self.mode == "client" and not self.connect and self.config_file is None:
             raise BusConfigError("client mode needs --zenoh-connect ENDPOINT (a zenohd router)")
         for endpoint in (*self.listen, *self.connect):
@@ -71,6 +73,39 @@ def parse_endpoints(values: Sequence[str] | None) -> tuple[str, ...]:
     for value in values or ():
         out.extend(v.strip() for v in value.split(",") if v.strip())
     return tuple(out)
+
+
+def add_bus_flags(parser: argparse.ArgumentParser, *, with_mode: bool = True) -> None:
+    """The --zenoh-* flags of every program that joins the bus (agent, GCS; the router, which
+    has no mode to choose, without --zenoh-mode)."""
+    if with_mode:
+        parser.add_argument(
+            "--zenoh-mode", choices=("peer", "client"), default=None,
+            help="peer (the default unless --zenoh-config says otherwise; no router needed) or "
+            "client through a router (swarm-gcs router)",
+        )  # fmt: skip
+    parser.add_argument(
+        "--zenoh-connect", action="append", metavar="EP", help="endpoint to connect to, "
+        "e.g. tcp/10.0.0.2:7447 (repeatable); explicit endpoints turn multicast scouting off",
+    )  # fmt: skip
+    parser.add_argument(
+        "--zenoh-listen", action="append", metavar="EP", help="endpoint to listen on (repeatable)"
+    )
+    parser.add_argument(
+        "--zenoh-config", type=Path, default=None,
+        help="Zenoh JSON5 config file, e.g. the member's file from swarm-gcs certs (TLS, access "
+        "control); the flags above override it",
+    )  # fmt: skip
+
+
+def settings_from_args(args: argparse.Namespace) -> BusSettings:
+    """BusSettings from the flags `add_bus_flags` added; BusConfigError if they are refused."""
+    if args.zenoh_config is not None and not Path(args.zenoh_config).is_file():
+        raise BusConfigError(f"--zenoh-config {args.zenoh_config}: no such file")
+    return settings_from_flags(
+        getattr(args, "zenoh_mode", "router"), args.zenoh_listen, args.zenoh_connect,
+        args.zenoh_config,
+    )  # fmt: skip
 
 
 def settings_from_flags(

@@ -11,6 +11,9 @@ furthest ahead), so the recording and the summary line up with the in-process si
 events before the go are recorded at negative times. Wall times (timeouts, silences, repeats)
 are read on one clock injected into `LiveRun` (`time.monotonic` by default).
 
+Joined (`swarm-gcs run --join SWARM`), the GCS starts no process at all: the agents already run
+on their vehicles, and it watches every vehicle through its agent's state on the bus.
+
 Attached vehicles given as udpout:HOST:PORT are watched over the GCS's own MAVLink link to that
 port (the built-in SITL serves many clients on each vehicle's port). Any other connection
 (udp:/udpin:, tcp:, serial) belongs to the agent alone, and the GCS watches that vehicle through
@@ -48,7 +51,7 @@ from gcs.live.phases import (
     fly,
     preflight,
 )
-from gcs.live.run import GCS_BUS_ID, live_recorder, run_live
+from gcs.live.run import GCS_BUS_ID, JoinSettings, live_recorder, run_live
 from gcs.live.state import (
     CONTACT_CHECK_MS,
     AgentProcesses,
@@ -79,6 +82,7 @@ __all__ = [
     "Alerts",
     "DiagFeed",
     "DiagLog",
+    "JoinSettings",
     "LiveRun",
     "MavlinkWatch",
     "Outcome",

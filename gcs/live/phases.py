@@ -48,7 +48,10 @@ def preflight(run: LiveRun, mission: bytes, timeout_s: float) -> Outcome | None:
             return outcome
         run.pump()
     run.launcher.start_agents(run.watch.system_ids())
-    run.event("agents started")
+    if run.launcher.agents:
+        run.event("agents started")
+    else:  # joined: they run on their vehicles already
+        run.event(f"joined swarm {run.launcher.swarm}: waiting for agents {run.ids}")
     last_mission = -math.inf
     early: set[int] = set()
     while True:

@@ -1,6 +1,13 @@
-"""`run_live`: one live run from start to summary. It starts the fleet (unless attached), the
-GCS's bus session and watch, flies the phases on a `LiveRun`, ends every process and
-summarises; Ctrl-C and SIGTERM only request the abort (`_stop_on_signals`)."""
+"""`run_live`: one live run from start to summary. It starts the fleet (unless attached or
+joined), the GCS's bus session and watch, flies the phases on a `LiveRun`, ends every process
+and summarises; Ctrl-C and SIGTERM only request the abort (`_stop_on_signals`).
+
+Joined (`JoinSettings`, `swarm-gcs run --join`), the GCS starts no process: the agents run on
+their vehicles already, each waiting for a mission on the bus under the swarm's name. The GCS
+joins the bus as it is told (its own Zenoh configuration: a peer among them or a router's
+client), publishes the mission, gives the go and watches every vehicle through its agent's state,
+then ends, records and summarises as in any other run; at the end the agents hold their
+vehicles and keep running."""
 
 from __future__ import annotations
 
@@ -11,17 +18,19 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 from typing import Any, TextIO
 
+from agent import frames
 from agent.bus import Bus, BusConfigError, BusSettings, wire
 from agent.mission import MissionSpec
 from agent.scenario import Scenario
-from gcs.launch import GCS_SLOT, SwarmLauncher
+from gcs.launch import GCS_SLOT, JoinedSwarm, SwarmLauncher
 from gcs.live.monitor import DiagFeed, DiagLog
 from gcs.live.phases import end_run, fly
-from gcs.live.state import LiveRun, Outcome, StopError, StopRequest
+from gcs.live.state import AgentProcesses, LiveRun, Outcome, StopError, StopRequest
 from gcs.live.watch import MavlinkWatch
 from gcs.metrics import CommandLimits, RunMetrics
 from gcs.record import RunRecorder, SinkFactory, default_blueprint
@@ -31,6 +40,17 @@ from gcs.summary import RunSummary, run_summary
 GCS_BUS_ID = 255
 """Bus id of the ground station's session: its MAVLink system id, outside the agents' ids
 (1..wire.MAX_AGENT_ID = 250), so no agent's state is ever refused as the GCS's own."""
+
+
+@dataclass(frozen=True)
+class JoinSettings:
+    """How the GCS joins a swarm whose agents are already running."""
+
+    swarm: str
+    """The swarm name the agents were started with (their --swarm)."""
+    bus: BusSettings
+    """The GCS's own way onto the bus: its endpoints, mode and Zenoh configuration (for a
+    secured swarm the `gcs` member's file of `swarm-gcs certs`)."""
 
 
 class _StartError(Exception):
@@ -50,16 +70,19 @@ def run_live(
     extra_sinks: SinkFactory | None = None,
     finish: Callable[[RunSummary], None] | None = None,
     clock: Callable[[], float] = time.monotonic,
+    join: JoinSettings | None = None,
 ) -> RunSummary:
     """Fly one live run; returns its summary (the `swarm-gcs sim` row plus `outcome`,
     `reason` and `recording`). Ends every child process before returning, on any exit.
 
-    attach: one MAVLink connection per vehicle (no fleet is started); extra_sinks: a live viewer
-    besides DIR/run.rrd; finish: called with the summary before the signal handlers are
+    attach: one MAVLink connection per vehicle (no fleet is started); join: fly the agents
+    already running under that swarm name on that bus (nothing is started); extra_sinks: a
+    live viewer besides DIR/run.rrd; finish: called with the summary before the signal handlers are
     restored, so what it writes cannot be cut short by a second Ctrl-C or SIGTERM; clock: the
     wall clock of the run, its bus session and its diagnostics."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    swarm = f"live-{uuid.uuid4().hex[:8]}"  # a fresh key space: no stray swarm can join in
+    # Started here: a fresh key space, so no stray swarm can join in.
+    swarm = join.swarm if join is not None else f"live-{uuid.uuid4().hex[:8]}"
     mission = wire.encode_mission(MissionSpec.from_scenario(scenario).to_wire())
     stop = StopRequest()
     diags = DiagLog()
@@ -75,10 +98,13 @@ def run_live(
             recorder.log_mission(mission_geometry(scenario))
             try:
                 try:
-                    launcher, bus, watch, feed = _start(
-                        stack, scenario, seed, out_dir, speedup, swarm, attach, diags, autopilot,
-                        clock,
-                    )  # fmt: skip
+                    if join is not None:
+                        launcher, bus, watch, feed = _join(stack, scenario, join, diags, clock)
+                    else:
+                        launcher, bus, watch, feed = _start(
+                            stack, scenario, seed, out_dir, speedup, swarm, attach, diags,
+                            autopilot, clock,
+                        )  # fmt: skip
                 except (RuntimeError, OSError, BusConfigError) as exc:
                     raise _StartError(f"could not start the swarm: {exc}") from exc
                 run = LiveRun(
@@ -131,7 +157,7 @@ def _start(
     diags: DiagLog,
     autopilot: str,
     clock: Callable[[], float],
-) -> tuple[SwarmLauncher, Bus, MavlinkWatch, DiagFeed]:
+) -> tuple[AgentProcesses, Bus, MavlinkWatch, DiagFeed]:
     """The fleet (unless attached), the GCS's bus session, its feed of the agents'
     diagnostics (into `diags`) and its MAVLink watch, each registered on `stack` to be ended.
     The agents start later, once their vehicles are heard."""
@@ -159,6 +185,23 @@ def _start(
     watch = MavlinkWatch(addresses, launcher.origin, bus_watched=bus_watched)
     stack.callback(watch.close)
     return launcher, bus, watch, feed
+
+
+def _join(
+    stack: contextlib.ExitStack,
+    scenario: Scenario,
+    join: JoinSettings,
+    diags: DiagLog,
+    clock: Callable[[], float],
+) -> tuple[AgentProcesses, Bus, MavlinkWatch, DiagFeed]:
+    """The GCS's bus session on a running swarm, its diagnostics feed and a watch of vehicles
+    1..n, every one through its agent's state on the bus."""
+    bus = stack.enter_context(Bus(join.bus, join.swarm, GCS_BUS_ID, clock, 3.0))
+    feed = DiagFeed(bus, diags, clock)
+    origin = frames.GeoPoint(*scenario.geo.origin)
+    watch = MavlinkWatch({}, origin, bus_watched=range(1, scenario.swarm.n + 1))
+    stack.callback(watch.close)
+    return JoinedSwarm(join.swarm), bus, watch, feed
 
 
 def _collisions(metrics: RunMetrics) -> str:
