@@ -103,6 +103,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--n", type=int, default=1, help="number of vehicles (system ids 1..N)")
     p.add_argument(
+        "--first-id", type=int, default=1, metavar="K",
+        help="system ids K..K+N-1 instead (ArduPilot's SYSID_THISMAV): one vehicle per host, "
+        "each with its own id, as on a real swarm",
+    )  # fmt: skip
+    p.add_argument(
         "--base-port",
         type=int,
         default=5760,
@@ -141,6 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> FleetConfig:
     if not 1 <= args.n <= 250:
         raise CliError("--n must be in 1..250")
+    if not 1 <= args.first_id <= 251 - args.n:
+        raise CliError(f"--first-id must be in 1..{251 - args.n} (system ids up to 250)")
     if not (math.isfinite(args.ready_after) and args.ready_after >= 0.0):
         raise CliError("--ready-after must be a non-negative number of seconds")
     home = parse_home(args.home) if args.home else DEFAULT_HOME
@@ -155,7 +162,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     for k, (east, north) in enumerate(offsets):
         vehicle_home = frames.enu_to_geodetic(east, north, 0.0, home)
         yaw = float(rng.uniform(-math.pi, math.pi)) if rng is not None else math.pi / 2.0
-        specs.append(VehicleSpec(system_id=k + 1, home=vehicle_home, yaw=yaw))
+        specs.append(VehicleSpec(system_id=args.first_id + k, home=vehicle_home, yaw=yaw))
     signing = SigningConfig(parse_key(args.signing_key)) if args.signing_key else None
     try:
         return FleetConfig(

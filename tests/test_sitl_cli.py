@@ -30,6 +30,13 @@ def test_defaults_and_grid_layout() -> None:
     assert all(v.yaw == pytest.approx(math.pi / 2) for v in config.vehicles)  # facing north
 
 
+def test_first_id_numbers_the_vehicles_from_it() -> None:
+    # One vehicle per host, as in the network lab: vehicle 7 is system 7 on its own.
+    assert [v.system_id for v in _config("--first-id", "7").vehicles] == [7]
+    last = _config("--first-id", "248", "--n", "3").vehicles
+    assert [v.system_id for v in last] == [248, 249, 250]
+
+
 def test_positions_file(tmp_path: Path) -> None:
     path = tmp_path / "pos.csv"
     path.write_text("# east, north\n0,0\n10.5, -3\n\n-7 8  # third\n")
@@ -82,6 +89,8 @@ def test_autopilot_personality() -> None:
         ["--base-port", "65535", "--n", "2"],
         ["--out", "udp:host:0"],
         ["--physics-hz", "0"],
+        ["--first-id", "0"],
+        ["--first-id", "249", "--n", "3"],
     ],
 )
 def test_bad_values_are_refused(args: list[str]) -> None:
