@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 DEMO_DIR ?= runs/demo
 
-.PHONY: install test test-fast lint typecheck pytest demo bench clean
+.PHONY: install system-deps test test-fast lint typecheck pytest demo bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,6 +15,16 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The network lab (tests/support/netlab.py) needs `ip`, `tc` and `nft`: as root, install Debian's
+# iproute2 and nftables where one is missing (a no-op once they are there; without root the lab
+# tests skip, saying why).
+SBIN_PATH := $(PATH):/usr/sbin:/sbin
+system-deps:
+	@if [ "$$(id -u)" -eq 0 ] && ! PATH="$(SBIN_PATH)" sh -c 'command -v ip && command -v tc && command -v nft' >/dev/null 2>&1; then \
+		DEBIAN_FRONTEND=noninteractive apt-get update -qq >/dev/null && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends iproute2 nftables >/dev/null; \
+	fi
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/lint-imports
@@ -22,11 +32,11 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(VENV)/bin/mypy
 
-pytest: $(STAMP)
+pytest: $(STAMP) system-deps
 	$(VENV)/bin/pytest
 
 # Everything but the tests marked slow (processes, Zenoh sessions, long closed-loop runs).
-test-fast: $(STAMP)
+test-fast: $(STAMP) system-deps
 	$(VENV)/bin/pytest -m "not slow"
 
 test: lint typecheck pytest

@@ -1,0 +1,231 @@
+"""A swarm flown in the network lab (`tests.support.netlab`), as it is fielded: one host per
+vehicle running its own `sitl-fleet --n 1 --first-id K` and its `swarm-agent` (the companion
+computer), one ground-station host running `swarm-gcs run --join` (and, for the router topology,
+`swarm-gcs router`), every vehicle's link impaired as asked. The test or benchmark then reads the
+GCS's exit code and summary.
+
+Impairments are per vehicle link (the GCS's link stays clean): loss each way (nftables), a
+bandwidth cap each way (tbf) and an added delay with jitter (the lab's delay relay in front of
+every bus listener on the link). Peer to peer, every bus connection between two members crosses
+one relay: +D one way between any two of them. Through the router, the relay sits in front of
+the router's listener, so each client's link gains D and vehicle to vehicle, through the router,
+gains 2 D (the in-process twin is given the same: `bus_delay_s`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import shutil
+import subprocess
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from agent.scenario import Scenario, initial_states
+from tests.support.netlab import Host, NetLab
+
+Topology = Literal["peer", "router"]
+
+BUS_PORT = 7447
+"""Every member's bus listener (each host has its own port space)."""
+ROUTER_PORT = 7448
+"""The router's listener on the ground-station host."""
+VEHICLE_PORT = 5760
+"""The vehicle's MAVLink UDP port inside its host."""
+SWARM = "lab"
+GCS_MARGIN_S = 240.0
+"""Wall seconds the GCS gets beyond the scenario's duration (preflight, ending)."""
+
+
+@dataclass(frozen=True)
+class Impairment:
+    """What every vehicle link suffers."""
+
+    name: str = "clean"
+    loss: float = 0.0
+    """Share of packets lost each way."""
+    delay_ms: float = 0.0
+    jitter_ms: float = 0.0
+    rate_kbit: float | None = None
+
+    @property
+    def delayed(self) -> bool:
+        return self.delay_ms > 0.0 or self.jitter_ms > 0.0
+
+
+CLEAN = Impairment()
+LAB_CASES = (
+    CLEAN,
+    Impairment("loss 10 %", loss=0.10),
+    Impairment("loss 30 %", loss=0.30),
+    Impairment("delay 200+-50 ms", delay_ms=200.0, jitter_ms=50.0),
+    Impairment("cap 250 kbit/s", rate_kbit=250.0),
+)
+"""The cases of issue 13's table."""
+
+
+def bus_delay_s(impairment: Impairment, topology: Topology) -> float:
+    """Added one-way delay between two vehicles' agents (see the module's docstring)."""
+    hops = 2 if topology == "router" else 1
+    return hops * impairment.delay_ms / 1000.0
+
+
+@dataclass
+class LabRun:
+    """What one lab flight gave."""
+
+    exit_code: int | None
+    summary: dict[str, Any] | None
+    out_dir: Path
+    logs: dict[str, str] = field(default_factory=dict)
+    link_bytes_per_s: dict[int, tuple[float, float]] = field(default_factory=dict)
+    """Bytes each vehicle's link carried out and in per wall second over the GCS's run: its
+    bus traffic on the wire (Zenoh, TCP and IP headers included; MAVLink stays inside the host)."""
+
+
+def link_bytes(host: Host) -> tuple[int, int]:
+    """(sent, received) bytes of a host's lab interface so far."""
+    ip = shutil.which("ip") or "/usr/sbin/ip"
+    out = host.run([ip, "-j", "-s", "link", "show", host.iface]).stdout
+    stats = json.loads(out)[0]["stats64"]
+    return int(stats["tx"]["bytes"]), int(stats["rx"]["bytes"])
+
+
+@dataclass
+class LabSwarm:
+    """Builds the hosts, starts vehicles, agents (and router), then flies the GCS."""
+
+    lab: NetLab
+    scenario_path: Path
+    scenario: Scenario
+    seed: int
+    topology: Topology
+    impairment: Impairment
+    workdir: Path
+    speedup: float = 1.0
+    agent_args: tuple[str, ...] = ()
+    gcs: Host | None = None
+    vehicles: dict[int, Host] = field(default_factory=dict)
+    bus: dict[int, list[str]] = field(default_factory=dict)
+    """Each member's --zenoh-* flags, by agent id (0: the GCS)."""
+    _logs: dict[str, Path] = field(default_factory=dict)
+
+    def build(self) -> None:
+        self.gcs = self.lab.add_host("gcs")
+        for k in range(1, self.scenario.swarm.n + 1):
+            self.vehicles[k] = self.lab.add_host(f"uav{k}")
+        for host in self.vehicles.values():
+            if self.impairment.loss > 0.0:
+                host.set_loss(self.impairment.loss)
+            if self.impairment.rate_kbit is not None:
+                host.set_rate(self.impairment.rate_kbit)
+
+    def _listen(self, host: Host, port: int, seed: int) -> str:
+        """The endpoint a bus listener on `host` binds: behind a delay relay when delayed."""
+        if not self.impairment.delayed:
+            return f"tcp/{host.ip}:{port}"
+        host.delay_inbound(port, self.impairment.delay_ms, self.impairment.jitter_ms, seed=seed)
+        return f"tcp/127.0.0.1:{port}"
+
+    def _log(self, name: str) -> Any:
+        path = self.workdir / f"{name}.log"
+        self._logs[name] = path
+        return path.open("wb")
+
+    def start(self) -> None:
+        """Vehicles, router (if any) and agents; the agents then wait for the mission."""
+        assert self.gcs is not None
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        lat, lon, alt = self.scenario.geo.origin
+        starts = initial_states(self.scenario, self.seed)[:, :2]
+        for k, host in self.vehicles.items():
+            east, north = starts[k - 1]
+            positions = self.workdir / f"start{k}.txt"
+            positions.write_text(f"{east},{north}\n")
+            with self._log(f"fleet{k}") as log:
+                host.popen_python(
+                    "sitl.cli", "--n", "1", "--first-id", str(k), "--base-port", str(VEHICLE_PORT),
+                    "--speedup", str(self.speedup), "--ready-after", "2",
+                    "--home", f"{lat},{lon},{alt}", "--positions", str(positions),
+                    stdout=log, stderr=subprocess.STDOUT,
+                )  # fmt: skip
+        self.bus = self._bus_args()
+        for k, host in self.vehicles.items():
+            with self._log(f"agent{k}") as log:
+                host.popen_python(
+                    "agent.cli", "--id", str(k), "--mavlink", f"udpout:127.0.0.1:{VEHICLE_PORT}",
+                    "--swarm", SWARM, "--abort-action", "hold", "--log-level", "INFO",
+                    *self.bus[k], *self.agent_args, stdout=log, stderr=subprocess.STDOUT,
+                )  # fmt: skip
+
+    def _bus_args(self) -> dict[int, list[str]]:
+        """Each agent's --zenoh-* flags, by id (0: the GCS); starts the router if there is one."""
+        assert self.gcs is not None
+        if self.topology == "router":
+            router_listen = self._listen(self.gcs, ROUTER_PORT, seed=self.seed)
+            with self._log("router") as log:
+                self.gcs.popen_python(
+                    "gcs.cli", "router", "--zenoh-listen", router_listen,
+                    stdout=log, stderr=subprocess.STDOUT,
+                )  # fmt: skip
+            router = f"tcp/{self.gcs.ip}:{ROUTER_PORT}"
+            args = {k: ["--zenoh-mode", "client", "--zenoh-connect", router] for k in self.vehicles}
+            # The GCS is on the router's host: its own link is local, not a radio's.
+            args[0] = ["--zenoh-mode", "client", "--zenoh-connect", f"tcp/127.0.0.1:{ROUTER_PORT}"]
+            return args
+        members = {0: self.gcs, **self.vehicles}
+        listens = {
+            k: self._listen(host, BUS_PORT, seed=self.seed * 100 + k)
+            for k, host in members.items()
+        }
+        args = {}
+        for k in members:
+            args[k] = ["--zenoh-listen", listens[k]]
+            # Dial only the lower ids (the GCS, 0, is dialled by all): one link per pair.
+            for j, host in members.items():
+                if j < k:
+                    args[k] += ["--zenoh-connect", f"tcp/{host.ip}:{BUS_PORT}"]
+        return args
+
+    def fly(self, timeout_s: float | None = None) -> LabRun:
+        """The GCS joins, flies and ends the run; its exit code and summary."""
+        assert self.gcs is not None
+        out = self.workdir / "gcs"
+        before = {k: link_bytes(h) for k, h in self.vehicles.items()}
+        started = time.monotonic()
+        with self._log("gcs") as log:
+            proc = self.gcs.popen_python(
+                "gcs.cli", "run", str(self.scenario_path), "--seed", str(self.seed),
+                "--join", SWARM, "--out", str(out), "--speedup", str(self.speedup), *self.bus[0],
+                stdout=log, stderr=subprocess.STDOUT,
+            )  # fmt: skip
+        limit = timeout_s or self.scenario.duration_s / self.speedup + GCS_MARGIN_S
+        code: int | None
+        try:
+            code = proc.wait(timeout=limit)
+        except subprocess.TimeoutExpired:
+            proc.terminate()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=30)
+            code = None
+        wall = max(time.monotonic() - started, 1e-9)
+        rates = {}
+        for k, host in self.vehicles.items():
+            (tx0, rx0), (tx1, rx1) = before[k], link_bytes(host)
+            rates[k] = ((tx1 - tx0) / wall, (rx1 - rx0) / wall)
+        path = out / "summary.json"
+        summary = json.loads(path.read_text())["runs"][0] if path.exists() else None
+        return LabRun(code, summary, out, self.logs(), rates)
+
+    def logs(self) -> dict[str, str]:
+        return {name: p.read_text(errors="replace") for name, p in self._logs.items()}
+
+
+@contextlib.contextmanager
+def lab_swarm(lab: NetLab, **kwargs: Any) -> Iterator[LabSwarm]:
+    swarm = LabSwarm(lab, **kwargs)
+    swarm.build()
+    yield swarm
