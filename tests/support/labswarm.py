@@ -36,6 +36,7 @@ ROUTER_PORT = 7448
 VEHICLE_PORT = 5760
 """The vehicle's MAVLink UDP port inside its host."""
 SWARM = "lab"
+ROUTER_UP_S = 30.0
 GCS_MARGIN_S = 240.0
 """Wall seconds the GCS gets beyond the scenario's duration (preflight, ending)."""
 
@@ -171,6 +172,8 @@ class LabSwarm:
                     "gcs.cli", "router", "--zenoh-listen", router_listen,
                     stdout=log, stderr=subprocess.STDOUT,
                 )  # fmt: skip
+            # A Zenoh client's session opens only once its router listens.
+            self._wait_for("router", "routing the swarm's bus", ROUTER_UP_S)
             router = f"tcp/{self.gcs.ip}:{ROUTER_PORT}"
             args = {k: ["--zenoh-mode", "client", "--zenoh-connect", router] for k in self.vehicles}
             # The GCS is on the router's host: its own link is local, not a radio's.
@@ -219,6 +222,13 @@ class LabSwarm:
         path = out / "summary.json"
         summary = json.loads(path.read_text())["runs"][0] if path.exists() else None
         return LabRun(code, summary, out, self.logs(), rates)
+
+    def _wait_for(self, name: str, text: str, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while text not in self._logs[name].read_text(errors="replace"):
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{name} did not say {text!r} in {timeout_s:.0f} s")
+            time.sleep(0.1)
 
     def logs(self) -> dict[str, str]:
         return {name: p.read_text(errors="replace") for name, p in self._logs.items()}

@@ -1,0 +1,54 @@
+"""A bus member for tests across the network lab, run inside a lab host:
+
+    python -m tests.support.bus_probe --id 1 --seconds 8 [--zenoh-* ...] [--spoof 5]
+
+For `--seconds` it publishes its own state every 50 ms (and, with `--spoof K`, a well-formed
+state of agent K on agent K's key, as a captured vehicle would try), takes every state the bus
+lets in, and at the end prints one JSON line: {"heard": {id: count}, "rejected": {...}}. It
+ends by itself; a bus that cannot be opened prints {"error": ...} and exits 3."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import Counter
+
+from agent.bus import Bus, BusConfigError, add_bus_flags, settings_from_args, wire
+from tests.support.bus import SWARM, state
+
+PUBLISH_EVERY_S = 0.05
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--id", type=int, required=True)
+    parser.add_argument("--seconds", type=float, default=8.0)
+    parser.add_argument("--spoof", type=int, default=None, metavar="K")
+    add_bus_flags(parser)
+    args = parser.parse_args(argv)
+    heard: Counter[int] = Counter()
+    try:
+        bus = Bus(settings_from_args(args), SWARM, args.id, time.monotonic, forget_after_s=5.0)
+    except BusConfigError as exc:
+        print(json.dumps({"error": str(exc)}), flush=True)
+        return 3
+    with bus:
+        seq = 0
+        end = time.monotonic() + args.seconds
+        while time.monotonic() < end:
+            seq += 1
+            bus.publish_state(state(args.id, seq))
+            if args.spoof is not None:
+                spoofed = wire.encode_state(state(args.spoof, seq))
+                bus.put_raw(wire.state_key(SWARM, args.spoof), spoofed)
+            time.sleep(PUBLISH_EVERY_S)
+            heard.update(msg.id for msg, _ in bus.take_states())
+        rejected = dict(bus.rejected())
+    print(json.dumps({"heard": {str(k): v for k, v in heard.items()}, "rejected": rejected}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
