@@ -19,7 +19,8 @@ from types import FrameType
 
 from agent.bus import BusConfigError, add_bus_flags, settings_from_args, wire
 from agent.guidance.params import MAX_ACTUATION_DELAY_S, ConfigError
-from agent.loop import Agent, AgentConfig
+from agent.loop import DEFAULT_DIAG_HZ, Agent, AgentConfig
+from agent.mavlink.codec import SigningConfig, key_from_arg
 from agent.mavlink.link import LinkError
 from agent.mission import MissionSpec
 
@@ -45,6 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
         "tcp:HOST:PORT, or a serial device DEV (see --baud)",
     )
     p.add_argument("--baud", type=int, default=115200, help="serial baud rate")
+    p.add_argument(
+        "--signing-key", default=None, metavar="FILE|HEX",
+        help="MAVLink 2 signing of the autopilot link with this vehicle's key (a file, as "
+        "swarm-gcs certs --mavlink-keys writes, or 64 hex digits): every packet sent is signed, "
+        "and unsigned, wrongly signed or replayed packets from the vehicle are refused",
+    )  # fmt: skip
     p.add_argument(
         "--target-system", type=int, default=None, help="vehicle's system id if not --id"
     )
@@ -85,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--stream-rate", type=float, default=20.0, metavar="HZ",
         help="position/attitude telemetry rate to request (>= 10)",
+    )  # fmt: skip
+    p.add_argument(
+        "--diag-hz", type=float, default=DEFAULT_DIAG_HZ, metavar="HZ",
+        help="diagnostics sent to the GCS per second of vehicle time, each with every tick "
+        f"since the last (default {DEFAULT_DIAG_HZ:g}: about 0.35 kB/s; the tick rate or more: "
+        "one per tick, each with the MPC's predicted points)",
     )  # fmt: skip
     p.add_argument(
         "--preflight-timeout", type=float, default=180.0, metavar="S",
@@ -163,6 +176,12 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         bus = settings_from_args(args)
     except BusConfigError as exc:
         raise CliError(str(exc)) from None
+    signing = None
+    if args.signing_key is not None:
+        try:
+            signing = SigningConfig(key_from_arg(args.signing_key))
+        except ValueError as exc:
+            raise CliError(f"--signing-key: {exc}") from None
     return AgentConfig(
         agent_id=args.id,
         connection=args.mavlink,
@@ -176,6 +195,7 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         peer_stale_s=stale,
         peer_drop_s=drop,
         stream_rate_hz=args.stream_rate,
+        diag_hz=_positive(args.diag_hz, "--diag-hz"),
         preflight_timeout_s=_positive(args.preflight_timeout, "--preflight-timeout"),
         vehicle_model=args.vehicle_model,
         velocity_lag_s=(
@@ -189,6 +209,7 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
             else _seconds_within(args.actuation_delay, "--actuation-delay", MAX_ACTUATION_DELAY_S)
         ),
         wait_go=args.wait_go or mission is None,
+        signing=signing,
     )
 
 

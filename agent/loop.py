@@ -28,6 +28,7 @@ from agent.bus import Bus, BusSettings, wire
 from agent.decision import Decision, Guidance
 from agent.guidance.params import ConfigError, GuidanceParams
 from agent.guidance.setpoint import altitude_hold_climb_rate
+from agent.mavlink.codec import SigningConfig
 from agent.mavlink.link import Heartbeat, LinkError, MavlinkLink, ShutdownError
 from agent.mavlink.messages import OwnState, own_state
 from agent.mavlink.modes import Autopilot, FlightMode, custom_mode, mode_label
@@ -48,6 +49,10 @@ VEHICLE_REPEAT_STATES = 25
 """The vehicle model is said again every this many states (5 s at 5 Hz)."""
 PARAM_READ_TIMEOUT_S = 5.0
 """Wall seconds to read the vehicle's velocity-loop parameters before assuming the defaults."""
+DEFAULT_DIAG_HZ = 1.0
+"""Diagnostics on the bus per second of vehicle time. Each carries every tick since the
+previous one (`wire.encode_diags`), so the rate only sets how late the GCS hears them and how
+often it gets the predicted points: 1 Hz costs an agent about 0.35 kB/s of its link."""
 
 
 class OverrideWatch:
@@ -128,6 +133,11 @@ class AgentConfig:
     (stock ArduCopter's when they cannot be read); mission: as the mission's parameters say."""
     wait_go: bool = False
     """After preflight, hold at altitude (status ready) until the GCS's go command."""
+    signing: SigningConfig | None = None
+    """MAVLink 2 signing of the autopilot link (`--signing-key`); None: unsigned."""
+    diag_hz: float = DEFAULT_DIAG_HZ
+    """Diagnostics published per second of vehicle time, each with the ticks since the last;
+    at or above the tick rate one per tick, each with its predicted points."""
 
     @property
     def vehicle_id(self) -> int:
@@ -143,6 +153,10 @@ class Stats:
     compute_ms: list[float] = field(default_factory=list)
     """Tick start -> setpoint sent (the guidance itself), per tick, ms."""
     telemetry_failsafes: int = 0
+    slack_ticks: int = 0
+    fallback_ticks: int = 0
+    inaccurate_ticks: int = 0
+    """Running counts, over the ticks whose diag says guiding, that the diags carry."""
 
 
 class Agent:
@@ -174,6 +188,10 @@ class Agent:
         """The vehicle's velocity loop as read at preflight (None: the mission's model)."""
         self._vehicle_message: wire.VehicleMessage | None = None
         self.own: OwnState | None = None
+        self._diags: list[wire.DiagMessage] = []
+        """Ticks' diagnostics not yet published (`_publish_diag`)."""
+        self._ticks_per_diag = 1
+        self._diag_interval_ms = 0
 
     def current_status(self) -> wire.AgentStatus:
         # a call, so the type checker does not carry a narrowed status across other calls
@@ -197,6 +215,10 @@ class Agent:
         return self.own
 
     def publish_state(self) -> None:
+        if self._diags and self._diags[-1].status != self.status:
+            # The ticks before a change of status go first: a GCS that acts on the status
+            # (ends its run on "holding", say) has had them.
+            self._flush_diags()
         own = self.own
         if own is None:
             return
@@ -379,6 +401,10 @@ class Agent:
         self.guidance = Guidance(cfg.agent_id, spec)
         self._publish_vehicle(params)
         period_ms = round(self.spec.params.sample_period_s * 1000)
+        self._ticks_per_diag = ticks_per_diag(cfg.diag_hz, self.spec.params.sample_period_s)
+        self._diag_interval_ms = (
+            0 if self._ticks_per_diag == 1 else min(self._ticks_per_diag * period_ms, 0xFFFF)
+        )
         next_tick_ms: int | None = None
         # Everything alive now (modules, sessions, the MPC) lives as long as the process: take
         # it out of the collector's reach, or a full collection (~13 ms over the ~65k objects
@@ -502,28 +528,38 @@ class Agent:
         self._publish_diag(own, decision, tick_ms)
 
     def _publish_diag(self, own: OwnState, decision: Decision | None, tick_ms: float) -> None:
+        """This tick's diagnostics, published with the ticks before it every `_ticks_per_diag`
+        (the running counts carried, so the GCS's sums need no diag to arrive)."""
         result = decision.result if decision is not None else None
         solution = result.solution if result is not None else None
         predicted: tuple[tuple[float, float], ...] = ()
         if solution is not None:
             pts = np.asarray(solution.predicted_positions, dtype=np.float64).reshape(-1, 2)
             if np.all(np.isfinite(pts)):
-                predicted = tuple((float(a), float(b)) for a, b in pts)
+                predicted = tuple((float(a), float(b)) for a, b in pts[: wire.MAX_PREDICTED])
         solver_ms = float(solution.solver_ms) if solution is not None else 0.0
+        slack = bool(solution.slack_used) if solution is not None else False
+        fallback = bool(solution.fallback) if solution is not None else decision is not None
+        solver_status = solution.status.value if solution is not None else "none"
+        stats = self.stats
+        if self.status == "guiding":  # what the GCS sums, counted here once for all
+            stats.slack_ticks += slack
+            stats.fallback_ticks += fallback
+            stats.inaccurate_ticks += solver_status == "inaccurate"
         diag = wire.DiagMessage(
             id=self.config.agent_id,
             seq=self._seq,
             time_boot_ms=own.time_boot_ms,
             status=self.status,
-            tick_ms=max(tick_ms, 0.0),
-            solver_ms=solver_ms if math.isfinite(solver_ms) else 0.0,
-            solver_status=solution.status.value if solution is not None else "none",
-            slack_used=bool(solution.slack_used) if solution is not None else False,
-            fallback=bool(solution.fallback) if solution is not None else decision is not None,
-            active_constraints=solution.active_threats if solution is not None else 0,
+            tick_ms=_within(tick_ms, 0.0, wire.MAX_DIAG_MS),
+            solver_ms=_within(solver_ms, 0.0, wire.MAX_DIAG_MS),
+            solver_status=solver_status,
+            slack_used=slack,
+            fallback=fallback,
+            active_constraints=min(solution.active_threats, 255) if solution is not None else 0,
             visible_neighbours=decision.neighbour_ids if decision is not None else (),
             predicted=predicted,
-            missed_deadlines=self.stats.missed_deadlines,
+            missed_deadlines=stats.missed_deadlines,
             rejected=self.bus.rejected(),
             command=_finite_pair(result.u_speed, result.u_heading, wire.MAX_INPUT)
             if result is not None
@@ -533,10 +569,22 @@ class Agent:
             else (0.0, 0.0),
             safety_overrides=self.guidance.safety_overrides if self.guidance is not None else 0,
             overridden=decision is not None and decision.safety_override,
+            slack_ticks=stats.slack_ticks,
+            fallback_ticks=stats.fallback_ticks,
+            inaccurate_ticks=stats.inaccurate_ticks,
+            interval_ms=self._diag_interval_ms,
         )
+        self._diags.append(diag)
+        if len(self._diags) >= self._ticks_per_diag:
+            self._flush_diags()
+
+    def _flush_diags(self) -> None:
+        batch, self._diags = self._diags, []
+        if not batch:
+            return
         try:
-            self.bus.publish_diag(diag)
-        except Exception:
+            self.bus.publish_diags(batch)
+        except Exception:  # a closing session must not take the loop down
             log.exception("agent %d: diag publish failed", self.config.agent_id)
 
     def shutdown(self) -> None:
@@ -574,6 +622,17 @@ def _given_or(value: float | None, default: float) -> float:
     return default if value is None else value
 
 
+def ticks_per_diag(diag_hz: float, sample_period_s: float) -> int:
+    """Ticks one diag carries: one diag every 1/diag_hz of vehicle time, at most one per tick
+    and at least one per `wire.MAX_DIAG_TICKS`."""
+    return min(max(round(1.0 / (diag_hz * sample_period_s)), 1), wire.MAX_DIAG_TICKS)
+
+
+def _within(value: float, low: float, high: float) -> float:
+    """value clipped to [low, high], a non-finite one as low: a diag must always encode."""
+    return min(max(float(value), low), high) if math.isfinite(value) else low
+
+
 def _finite_pair(a: float, b: float, bound: float) -> tuple[float, float]:
     """(a, b) clipped to +-bound, non-finite values as 0: a diag must always encode."""
 
@@ -584,7 +643,10 @@ def _finite_pair(a: float, b: float, bound: float) -> tuple[float, float]:
 
 
 def _default_link(config: AgentConfig) -> MavlinkLink:
-    return MavlinkLink(config.connection, config.vehicle_id, config.agent_id, config.baud)
+    return MavlinkLink(
+        config.connection, config.vehicle_id, config.agent_id, config.baud,
+        signing=config.signing,
+    )  # fmt: skip
 
 
 def _default_bus(config: AgentConfig, vehicle_clock: Callable[[], float]) -> Bus:

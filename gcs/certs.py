@@ -43,6 +43,12 @@ The section is fixed at session start: a member added later needs new configurat
 
 Private keys are written with mode 0o600 (created so, never readable by others in between).
 Everything is built in memory first (`_issue`), so a refused argument writes nothing.
+
+`make_vehicle_keys` writes the other secret of a swarm, one per vehicle: ``vehicle-<k>.key``,
+the MAVLink 2 signing key shared by vehicle k's autopilot and its agent (32 random bytes as 64
+hex digits and a newline, mode 0o600), for ``swarm-agent --signing-key`` and ``sitl-fleet
+--signing-key-dir``; on ArduPilot, set the same key with MAVProxy's ``signing setup`` (over a
+link you trust: the key travels in clear) or a SETUP_SIGNING message.
 """
 
 from __future__ import annotations
@@ -64,6 +70,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from agent.bus.access import zenoh_access_control
+from agent.mavlink.codec import VEHICLE_KEY_FILE
 
 __all__ = [
     "CA_CERT",
@@ -71,6 +78,7 @@ __all__ = [
     "MEMBER_NAME",
     "VERIFY_NAME_ON_CONNECT",
     "make_swarm_certificates",
+    "make_vehicle_keys",
     "zenoh_tls_config",
 ]
 
@@ -335,3 +343,31 @@ def make_swarm_certificates(
         _write(config, text.encode(), 0o644)
         configs[name] = config
     return configs
+
+
+def make_vehicle_keys(
+    out_dir: Path, vehicles: int | Sequence[int], *, overwrite: bool = False
+) -> dict[int, Path]:
+    """A fresh MAVLink 2 signing key for each vehicle (1..`vehicles`, or the system ids
+    given), written as ``out_dir/vehicle-<k>.key`` (see the module's docstring; `out_dir` is
+    created, mode 0o700, if missing). Refuses (ValueError, nothing written) to replace an
+    existing key file unless `overwrite`: the vehicle's autopilot would still hold the old one.
+    Returns {k: path}."""
+    if isinstance(vehicles, bool):
+        raise ValueError(f"vehicles must be a count or system ids, got {vehicles!r}")
+    ids = list(range(1, vehicles + 1)) if isinstance(vehicles, int) else list(vehicles)
+    if not ids or any(isinstance(k, bool) or not 1 <= k <= 255 for k in ids):
+        raise ValueError(f"vehicle system ids must lie within 1..255, got {vehicles!r}")
+    if len(set(ids)) != len(ids):
+        raise ValueError("a vehicle system id given twice")
+    out_dir = Path(out_dir).resolve()
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"{out_dir} exists and is not a directory")
+    paths = {k: out_dir / VEHICLE_KEY_FILE.format(k) for k in ids}
+    existing = [str(p) for p in paths.values() if p.exists()]
+    if existing and not overwrite:
+        raise ValueError(f"would overwrite {', '.join(existing)}; pass overwrite=True")
+    out_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+    for path in paths.values():
+        _write(path, (secrets.token_hex(32) + "\n").encode("ascii"), 0o600)
+    return paths

@@ -212,7 +212,7 @@ def cmd_packing(args: argparse.Namespace) -> int:
 
 def cmd_certs(args: argparse.Namespace) -> int:
     from agent.bus.access import GCS_MEMBER, ROUTER_MEMBER, agent_member
-    from gcs.certs import make_swarm_certificates
+    from gcs.certs import make_swarm_certificates, make_vehicle_keys
 
     if not 0 <= args.agents <= wire.MAX_AGENT_ID:
         raise ConfigError(f"--agents must lie within [0, {wire.MAX_AGENT_ID}], got {args.agents}")
@@ -225,10 +225,17 @@ def cmd_certs(args: argparse.Namespace) -> int:
             overwrite=args.overwrite, verify_name_on_connect=not args.no_verify_name,
             access_control=not args.no_access_control,
         )  # fmt: skip
+        keys = (
+            make_vehicle_keys(Path(args.out_dir), args.agents, overwrite=args.overwrite)
+            if args.mavlink_keys and args.agents
+            else {}
+        )
     except ValueError as err:
         raise ConfigError(str(err)) from None
     for name, config in configs.items():
         print(f"{name}: {config}")
+    for k, key in keys.items():
+        print(f"vehicle {k} MAVLink signing key: {key}")
     out = Path(args.out_dir).resolve()
     print(
         f"swarm CA: {out / 'ca.pem'} (keep {out / 'ca-key.pem'} off the vehicles)\n"
@@ -296,6 +303,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ConfigError("--attach: an empty connection")
     if not (math.isfinite(args.preflight_timeout) and args.preflight_timeout > 0.0):
         raise ConfigError("--preflight-timeout must be a positive number of seconds")
+    if args.mavlink_keys is not None and args.attach is None:
+        raise ConfigError(
+            "--mavlink-keys is for --attach: the fleet the GCS starts gets fresh keys"
+        )
+    if args.mavlink_keys is not None and not Path(args.mavlink_keys).is_dir():
+        raise ConfigError(f"--mavlink-keys {args.mavlink_keys}: no such directory")
     join = _join_settings(args)
     sinks: SinkFactory | None = None
     if args.connect is not None:
@@ -320,6 +333,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         scenario, args.seed, out_dir, args.speedup,
         status_out=status, attach=attach, autopilot=args.autopilot, extra_sinks=sinks,
         finish=write, join=join, preflight_timeout_s=args.preflight_timeout,
+        mavlink_signing=not args.no_mavlink_signing,
+        mavlink_keys=Path(args.mavlink_keys) if args.mavlink_keys else None,
     )  # fmt: skip
     code = LIVE_EXIT_CODES[summary["outcome"]]
     recording = out_dir / "run.rrd"
@@ -438,6 +453,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="also a member 'router' for swarm-gcs router (its clients take every member's "
         "puts from it; it checks each against the client's certificate)",
     )  # fmt: skip
+    certs.add_argument(
+        "--mavlink-keys", action="store_true",
+        help="also DIR/vehicle-K.key for K = 1..N (--agents): each vehicle's MAVLink 2 signing "
+        "key, shared by its autopilot and its agent (swarm-agent --signing-key)",
+    )  # fmt: skip
     certs.add_argument("--days", type=int, default=365, help="validity (default 365)")
     certs.add_argument("--overwrite", action="store_true", help="replace an existing CA")
     certs.add_argument(
@@ -506,6 +526,17 @@ def build_parser() -> argparse.ArgumentParser:
         "fly the scenario's mission with them",
     )  # fmt: skip
     add_bus_flags(run)
+    signing = run.add_mutually_exclusive_group()
+    signing.add_argument(
+        "--no-mavlink-signing", action="store_true",
+        help="leave the links to the fleet it starts unsigned (by default each vehicle and its "
+        "agent share a fresh MAVLink 2 signing key)",
+    )  # fmt: skip
+    signing.add_argument(
+        "--mavlink-keys", metavar="DIR",
+        help="with --attach: the vehicles' signing keys, DIR/vehicle-K.key (swarm-gcs certs "
+        "--mavlink-keys); without it attached links are unsigned",
+    )  # fmt: skip
     run.add_argument(
         "--preflight-timeout", type=float, default=120.0, metavar="S",
         help="wall seconds for every vehicle to be heard and every agent ready (default 120)",

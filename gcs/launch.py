@@ -7,6 +7,12 @@ the swarm and ends the children itself.
 The fleet and the agents start in two steps so the caller can open its own bus session (on
 `endpoint(0)`, which every agent connects to) before the agents come up. Attached (`attach`,
 one MAVLink connection per vehicle), no fleet is started: agent k flies the k-th connection.
+
+MAVLink signing: the fleet it starts is signed by default, with a fresh random key per vehicle
+for this run only (`workdir/mavlink-keys/vehicle-<k>.key`, mode 0o600, deleted at the end);
+the fleet and agent k get vehicle k's key, and `signing` holds them for the ground station's
+own links. Attached vehicles are signed only with the keys given (`key_dir`, the same file
+names, vehicle k = agent k's vehicle): their autopilots must already hold them.
 """
 
 from __future__ import annotations
@@ -21,7 +27,9 @@ from pathlib import Path
 
 from agent import frames
 from agent.bus import wire
+from agent.mavlink.codec import VEHICLE_KEY_FILE, SigningConfig, read_key_file
 from agent.scenario import Scenario, initial_states
+from gcs.certs import make_vehicle_keys
 from sitl.process import FleetProcess
 
 GCS_SLOT = 0
@@ -61,11 +69,15 @@ class SwarmLauncher:
         ready_after_s: float = 2.0,
         attach: Sequence[str] = (),
         fleet_args: Sequence[str] = (),
+        sign: bool = True,
+        key_dir: Path | None = None,
     ) -> None:
         """mission_path: passed to the agents as --mission; None: they wait for it on the bus.
         attach: one MAVLink connection per vehicle (vehicle k = the k-th); no fleet is started.
         agent_args: extra swarm-agent arguments for every agent, before the scenario's
-        `[agent] args`; fleet_args: extra sitl-fleet arguments, e.g. ("--autopilot", "px4")."""
+        `[agent] args`; fleet_args: extra sitl-fleet arguments, e.g. ("--autopilot", "px4").
+        sign: sign the fleet it starts, a fresh key per vehicle (False: unsigned links).
+        key_dir: attached, the vehicles' keys (vehicle-<k>.key); None: unsigned links."""
         self.workdir, self.swarm, self.scenario = workdir, swarm, scenario
         self.speedup, self.seed, self.mission_path = speedup, seed, mission_path
         self.agent_args = tuple(agent_args)
@@ -79,6 +91,13 @@ class SwarmLauncher:
         self.ended: set[int] = set()
         """Agents ended on purpose (killed or stopped)."""
         self.ports = {k: free_port() for k in range(self.n + 1)}
+        self.sign = sign and not self.attach
+        self.key_files: dict[int, Path] = {}
+        """Each agent's signing key file, by agent id (none: an unsigned link)."""
+        self.signing: dict[int, SigningConfig] = {}
+        """Each vehicle's signing, by agent id, for the ground station's own links to it."""
+        if self.attach and key_dir is not None:
+            self._use_keys({k: key_dir / VEHICLE_KEY_FILE.format(k) for k in range(1, self.n + 1)})
         self._fleet: FleetProcess | None = None
         self._stack = contextlib.ExitStack()
 
@@ -117,17 +136,31 @@ class SwarmLauncher:
         """End the agents, then the fleet (so no vehicle is left without its agent's hold)."""
         self._stack.close()
 
+    def _use_keys(self, files: dict[int, Path]) -> None:
+        """Read every key now: a missing one fails before anything starts."""
+        self.signing = {k: SigningConfig(read_key_file(path)) for k, path in files.items()}
+        self.key_files = files
+
+    def _fresh_keys(self) -> Path:
+        """A new key per vehicle for this run, deleted when the launcher closes."""
+        key_dir = self.workdir / "mavlink-keys"
+        files = make_vehicle_keys(key_dir, self.n, overwrite=True)
+        self._stack.callback(_delete_keys, key_dir, list(files.values()))
+        self._use_keys(files)
+        return key_dir
+
     def start_fleet(self) -> None:
         starts = initial_states(self.scenario, self.seed)[:, :2]
         positions = self.workdir / "positions.txt"
         positions.write_text("".join(f"{e},{n}\n" for e, n in starts))
         o = self.origin
+        signing = ["--signing-key-dir", str(self._fresh_keys())] if self.sign else []
         self._fleet = self._stack.enter_context(
             FleetProcess(
                 ["--n", str(self.n), "--base-port", "0", "--speedup", str(self.speedup),
                  "--ready-after", str(self.ready_after_s),
                  "--home", f"{o.lat_deg},{o.lon_deg},{o.alt_m}", "--positions", str(positions),
-                 *self.fleet_args],
+                 *signing, *self.fleet_args],
                 new_session=True,
             )
         )  # fmt: skip
@@ -149,6 +182,8 @@ class SwarmLauncher:
             args += ["--target-system", str(target_system)]
         if self.mission_path is not None:
             args += ["--mission", str(self.mission_path)]
+        if k in self.key_files:
+            args += ["--signing-key", str(self.key_files[k])]
         for j in range(self.n + 1):
             if j != k:
                 args += ["--zenoh-connect", self.endpoint(j)]
@@ -191,6 +226,13 @@ class SwarmLauncher:
 
     def log(self, k: int) -> str:
         return (self.workdir / f"agent{k}.log").read_text(errors="replace")
+
+
+def _delete_keys(key_dir: Path, files: list[Path]) -> None:
+    for path in files:
+        path.unlink(missing_ok=True)
+    with contextlib.suppress(OSError):  # not empty: someone else's files, left alone
+        key_dir.rmdir()
 
 
 class JoinedSwarm:

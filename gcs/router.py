@@ -28,8 +28,12 @@ def open_router(settings: BusSettings) -> zenoh.Session:
         raise BusConfigError(f"a router's session opens in router mode, not {settings.mode!r}")
     if not settings.listen and settings.config_file is None:
         raise BusConfigError("a router needs --zenoh-listen ENDPOINT for its clients to connect to")
+    config = zenoh_config(settings)
     try:
-        return zenoh.open(zenoh_config(settings))
+        # Routers stamp every forwarded put with a Zenoh timestamp (about 20 bytes a message):
+        # the swarm's messages carry their own vehicle times, so on a radio it is pure cost.
+        config.insert_json5("timestamping/enabled", "false")
+        return zenoh.open(config)
     except zenoh.ZError as exc:
         raise BusConfigError(f"the router could not open its session: {exc}") from exc
 

@@ -18,7 +18,7 @@ from types import FrameType
 import numpy as np
 
 from agent import frames
-from agent.mavlink.codec import SigningConfig, parse_key
+from agent.mavlink.codec import VEHICLE_KEY_FILE, SigningConfig, parse_key, read_key_file
 from sitl.autopilot import VEHICLE_CLASSES
 from sitl.fleet import FleetConfig, FleetCore, FleetServer, VehicleSpec
 
@@ -97,6 +97,20 @@ def read_positions(path: Path, n: int) -> list[tuple[float, float]]:
     return offsets[:n]
 
 
+def read_vehicle_keys(key_dir: Path, system_ids: Sequence[int]) -> tuple[SigningConfig, ...]:
+    """Each vehicle's signing from key_dir/vehicle-<system id>.key; a missing or unreadable
+    file is an error (a vehicle meant to be signed is never left open)."""
+    if not key_dir.is_dir():
+        raise CliError(f"--signing-key-dir {key_dir}: not a directory")
+    out = []
+    for sysid in system_ids:
+        try:
+            out.append(SigningConfig(read_key_file(key_dir / VEHICLE_KEY_FILE.format(sysid))))
+        except ValueError as exc:
+            raise CliError(f"--signing-key-dir: {exc}") from exc
+    return tuple(out)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="sitl-fleet", description="N simulated MAVLink 2 multicopters (ArduCopter or PX4)"
@@ -129,9 +143,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="refuse arming and GUIDED for this many simulated seconds (EKF wait)",
     )
-    p.add_argument(
-        "--signing-key", default=None, help="MAVLink 2 signing key: 64 hex digits or a passphrase"
-    )
+    keys = p.add_mutually_exclusive_group()
+    keys.add_argument(
+        "--signing-key", default=None,
+        help="MAVLink 2 signing, one key for every vehicle: 64 hex digits or a passphrase",
+    )  # fmt: skip
+    keys.add_argument(
+        "--signing-key-dir", type=Path, default=None, metavar="DIR",
+        help="MAVLink 2 signing, a key per vehicle: DIR/vehicle-K.key for system id K (64 hex "
+        "digits, as swarm-gcs certs --mavlink-keys writes; every vehicle needs its file)",
+    )  # fmt: skip
     p.add_argument(
         "--autopilot",
         choices=sorted(VEHICLE_CLASSES),
@@ -164,6 +185,11 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         yaw = float(rng.uniform(-math.pi, math.pi)) if rng is not None else math.pi / 2.0
         specs.append(VehicleSpec(system_id=args.first_id + k, home=vehicle_home, yaw=yaw))
     signing = SigningConfig(parse_key(args.signing_key)) if args.signing_key else None
+    vehicle_signing = (
+        read_vehicle_keys(args.signing_key_dir, [s.system_id for s in specs])
+        if args.signing_key_dir is not None
+        else ()
+    )
     try:
         return FleetConfig(
             vehicles=tuple(specs),
@@ -174,6 +200,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
             physics_hz=args.physics_hz,
             ready_after_s=args.ready_after,
             signing=signing,
+            vehicle_signing=vehicle_signing,
             autopilot=args.autopilot,
         )
     except ValueError as exc:
@@ -201,6 +228,10 @@ def run(config: FleetConfig) -> int:
         server.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    for index in range(len(config.vehicles)):
+        summary = server.core.signing_summary(index)
+        if summary is not None:  # what signing let through and refused, for the record
+            print(summary, flush=True)
     print("sitl-fleet: stopped", flush=True)
     return 0
 

@@ -22,7 +22,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent import frames
-from agent.mavlink.codec import MavCodec, Message, SigningConfig
+from agent.mavlink.codec import (
+    REFUSALS,
+    MavCodec,
+    Message,
+    RefusalLog,
+    SigningConfig,
+    describe_refusals,
+)
 from agent.vehicle import HEADING
 from sitl import dynamics
 from sitl.autopilot import VEHICLE_CLASSES, Outbox
@@ -56,6 +63,10 @@ class FleetConfig:
     physics_hz: float = 50.0
     ready_after_s: float = 0.0
     signing: SigningConfig | None = None
+    """One key for every vehicle (`--signing-key`)."""
+    vehicle_signing: tuple[SigningConfig | None, ...] = ()
+    """A key per vehicle, in the order of `vehicles` (`--signing-key-dir`); replaces
+    `signing` where given."""
     client_timeout_s: float = 30.0
     """Wall seconds of silence after which a client stops getting telemetry."""
     max_clients: int = 16
@@ -76,6 +87,14 @@ class FleetConfig:
             raise ValueError("physics_hz must be in [1, 1000]")
         if not 0 <= self.base_port <= 65535 - 10 * (len(self.vehicles) - 1):
             raise ValueError("base port leaves no room for every vehicle's port")
+        if self.vehicle_signing and len(self.vehicle_signing) != len(self.vehicles):
+            raise ValueError("vehicle_signing needs one entry per vehicle")
+
+    def signing_of(self, index: int) -> SigningConfig | None:
+        """The signing of vehicle `index` (None: an unsigned vehicle)."""
+        if self.vehicle_signing and self.vehicle_signing[index] is not None:
+            return self.vehicle_signing[index]
+        return self.signing
 
     def port_of(self, index: int) -> int:
         return 0 if self.base_port == 0 else self.base_port + 10 * index
@@ -100,7 +119,8 @@ class FleetCore:
             for spec in config.vehicles
         ]
         self.codecs = [
-            MavCodec(spec.system_id, 1, config.signing, wall_clock) for spec in config.vehicles
+            MavCodec(spec.system_id, 1, config.signing_of(i), wall_clock)
+            for i, spec in enumerate(config.vehicles)
         ]
         n = len(self.vehicles)
         self.state = dynamics.FleetState.zeros(n)
@@ -116,6 +136,8 @@ class FleetCore:
         self.faults: Counter[int] = Counter()
         """Exceptions caught per vehicle index."""
         self.link_counters: list[Counter[str]] = [Counter() for _ in self.vehicles]
+        self.refusals = [RefusalLog() for _ in self.vehicles]
+        """Packets refused by each vehicle's signing, told at most every few seconds."""
 
     def snapshot(self, index: int) -> dynamics.Snapshot:
         return dynamics.snapshot(self.state, index)
@@ -126,13 +148,21 @@ class FleetCore:
 
     def receive(self, index: int, datagram: bytes) -> tuple[Packets, bool]:
         """Handle one datagram for vehicle `index`; returns its replies and whether it held
-        at least one valid MAVLink message (so its sender counts as a client)."""
+        at least one well-formed MAVLink packet (so its sender counts as a client).
+
+        On a signed vehicle a packet refused by signing (unsigned, wrongly signed, replayed)
+        is not handled, but its sender still gets the (signed) telemetry, read only: as on
+        ArduPilot, whose UDP port learns its peer below MAVLink, a ground station without the
+        key can watch a signed vehicle but not command it. Signing authenticates; it does not
+        hide the telemetry."""
         packets = Packets()
         counters = self.link_counters[index]
         codec = self.codecs[index]
         result = codec.decode(datagram)
         counters["bad_packets"] += result.bad
         counters["unsigned_rejected"] += result.unsigned_rejected
+        counters.update(result.refused)
+        self.refusals[index].add(result.refused)
         counters["unknown_messages"] += result.unknown
         vehicle = self.vehicles[index]
         for msg in result.messages:
@@ -144,7 +174,17 @@ class FleetCore:
             except Exception:
                 self._fault(index, "message handling")
         self._refresh_model(index)
-        return packets, bool(result.messages)
+        return packets, bool(result.messages) or result.unsigned_rejected > 0
+
+    def signing_summary(self, index: int) -> str | None:
+        """'vehicle sysid=K signing: messages=N unsigned=U bad_signature=B replayed=R' for a
+        signed vehicle (what it handled and what it refused), None for an unsigned one."""
+        if not self.codecs[index].signing_enabled:
+            return None
+        c = self.link_counters[index]
+        refused = " ".join(f"{r}={c.get(r, 0)}" for r in REFUSALS)
+        sysid = self.vehicles[index].system_id
+        return f"vehicle sysid={sysid} signing: messages={c['messages']} {refused}"
 
     def _refresh_model(self, index: int) -> None:
         vehicle = self.vehicles[index]
@@ -286,6 +326,12 @@ class FleetServer:
                 continue
             addr = (addr[0], addr[1])
             packets, valid = self.core.receive(index, data)
+            told = self.core.refusals[index].due(wall)
+            if told:
+                log.warning(
+                    "vehicle %d: refused %s packet(s), the last from %s:%d",
+                    self.core.vehicles[index].system_id, describe_refusals(told), *addr,
+                )  # fmt: skip
             if valid:
                 clients = self.clients[index]
                 if addr not in clients and len(clients) >= self.core.config.max_clients:

@@ -138,7 +138,7 @@ def test_garbage_flood_leaves_the_swarm_flying(tmp_path: Path, s1_n3: Scenario) 
         for k in ALL:
             rejected = run.watch.diags[k].rejected
             print(k, "rejected", rejected, "missed", run.watch.diags[k].missed_deadlines)
-            for reason in ("malformed", "spoofed_own_id", "version", "non_finite", "wrong_kind"):
+            for reason in ("malformed", "spoofed_own_id", "version", "out_of_range", "wrong_kind"):
                 assert rejected.get(reason, 0) > 0, (k, rejected)
             assert rejected.get("replay", 0) + rejected.get("seq_jump", 0) > 0, (k, rejected)
         assert all(not d.fallback for d in run.watch.diags.values())

@@ -22,8 +22,9 @@ from agent.bus import (
 )
 from gcs.launch import free_port
 from tests.support.bus import SWARM, exchange, state, wait_until
+from tests.support.hostile import forge_state, schema3_state
 
-DIAG = wire.DiagMessage(1, 0, 0, "guiding", 0.0, 0.0, "x", False, False, 0, (), (), 0)
+DIAG = wire.DiagMessage(1, 0, 0, "guiding", 0.0, 0.0, "solved", False, False, 0, (), (), 0)
 
 
 class Clock:
@@ -87,13 +88,12 @@ def test_hostile_payloads_are_rejected_and_counted(pair: tuple[Bus, Bus]) -> Non
     exchange(a, b, state(1, 0))  # link up
     key1 = wire.state_key(SWARM, 1)
     good = wire.encode_state(state(1, 100))
-    nan = good.replace(b'"x":10.0', b'"x":NaN')
     hostile = [
         (key1, b"\x00\x01garbage"),
         (key1, good[: len(good) // 2]),
-        (key1, nan),
-        (key1, good.replace(f'"v":{wire.SCHEMA_VERSION}'.encode(), b'"v":99')),
-        (key1, wire.encode_state(state(1, 101, x=5e6))),
+        (key1, schema3_state(state(1, 100))),  # an agent of the JSON schema 3
+        (key1, forge_state(state(1, 100), version=99)),
+        (key1, forge_state(state(1, 101), x=5 * 10**8)),  # 5000 km, as no encoder sends
         (wire.state_key(SWARM, 2), wire.encode_state(state(2, 1))),  # claims b's own id
         (wire.state_key(SWARM, 7), wire.encode_state(state(1, 102))),  # key says 7, body 1
         (key1, wire.encode_diag(DIAG)),
@@ -113,8 +113,7 @@ def test_hostile_payloads_are_rejected_and_counted(pair: tuple[Bus, Bus]) -> Non
     wait_until(sentinel, 30.0)  # generous: a loaded machine delays delivery, never loses it
     rejected = b.rejected()
     assert rejected["malformed"] == 2
-    assert rejected["non_finite"] == 1
-    assert rejected["version"] == 1
+    assert rejected["version"] == 2
     assert rejected["out_of_range"] == 1
     assert rejected["spoofed_own_id"] == 1
     assert rejected["key_mismatch"] == 1
@@ -122,6 +121,37 @@ def test_hostile_payloads_are_rejected_and_counted(pair: tuple[Bus, Bus]) -> Non
     assert rejected["replay"] == 2
     assert [s.seq for s in seen if s.seq >= 100] == [200, 201]
     assert all(math.isfinite(s.x) for s in seen)
+
+
+@pytest.mark.slow
+def test_a_batch_of_diagnostics_arrives_as_its_ticks(pair: tuple[Bus, Bus]) -> None:
+    a, b = pair
+    exchange(a, b, state(1, 0))
+    diags = b.subscribe_diags(64)
+    batch = [
+        wire.DiagMessage(1, 10 + i, 200 * i, "guiding", 1.0, 0.5, "solved", i == 1, False, 1,
+                         (2,), ((1.0, 2.0),) if i == 2 else (), i, slack_ticks=1)
+        for i in range(3)
+    ]  # fmt: skip
+    deadline = time.monotonic() + 10.0
+    while not diags.drain():  # until the subscription has reached a
+        assert time.monotonic() < deadline, "no diag crossed the bus"
+        a.publish_diag(DIAG)
+        time.sleep(0.05)
+    time.sleep(0.2)
+    diags.drain()
+    a.put_raw(wire.diag_key(SWARM, 1), b"garbage")
+    a.publish_diags(batch)
+    a.publish_diag(DIAG)
+    got: list[wire.DiagMessage] = []
+
+    def four() -> bool:
+        got.extend(diags.drain())
+        return len(got) >= 4
+
+    wait_until(four, 10.0)
+    assert got == [*wire.quantise_diags(batch), DIAG]
+    assert diags.rejected == 1
 
 
 @pytest.mark.slow

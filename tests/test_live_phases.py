@@ -16,9 +16,9 @@ from agent import frames
 from agent.bus import Bus, wire
 from agent.scenario import load_scenario
 from gcs.live import (
+    BUS_LINK_LOST_S,
     GO_REPEAT_S,
     GO_TIMEOUT_S,
-    LINK_LOST_S,
     LINK_WARN_S,
     LOW_SEPARATION,
     MISSION_REPEAT_S,
@@ -148,7 +148,8 @@ def every(status: wire.AgentStatus, positions: Any = APART) -> dict[int, Any]:
     return {k: (status, tuple(positions[k - 1])) for k in (1, 2, 3)}
 
 
-def test_link_lost_is_warned_after_link_warn_s_and_ends_the_flight_after_link_lost_s() -> None:
+def test_link_lost_is_warned_after_link_warn_s_and_ends_the_flight_after_bus_link_lost_s() -> None:
+    # These vehicles are watched through their agents' states on the bus: the longer limit.
     run, clock = make_run(lambda now: every("guiding") if now <= START + 0.5 else {})
     while clock() <= START + 0.5:
         run.pump()
@@ -157,11 +158,13 @@ def test_link_lost_is_warned_after_link_warn_s_and_ends_the_flight_after_link_lo
     assert heard == START + 0.5
     outcome = None
     while outcome is None:
-        assert clock() < heard + 10.0, "never ended"
+        assert clock() < heard + BUS_LINK_LOST_S + 10.0, "never ended"
         outcome = flight_step(run)
     assert outcome == "lost_vehicle"
-    assert clock() == heard + LINK_LOST_S + STEP  # the first poll over LINK_LOST_S
-    assert run.reason == f"vehicle 1: no position from its agent for {LINK_LOST_S + STEP:.1f} s"
+    assert clock() == heard + BUS_LINK_LOST_S + STEP  # the first poll over BUS_LINK_LOST_S
+    assert run.reason == (
+        f"vehicle 1: no position from its agent for {BUS_LINK_LOST_S + STEP:.1f} s"
+    )
     rec = recorder(run)
     for k in (1, 2, 3):
         warned = rec.first("link lost: no position from its agent for over 1 s", k)

@@ -229,7 +229,7 @@ def test_signing_accepts_signed_and_refuses_unsigned() -> None:
     key = passphrase_key("meshswarm test key")
     with FleetProcess(args) as fleet:
         with UdpClient(fleet.addresses[1]) as plain:
-            plain.hello()  # unsigned: refused, so we are no client and get nothing back
+            plain.hello()  # unsigned: refused (we may read the telemetry, not command)
             plain.send(dialect.MAVLink_command_long_message(1, 1, 176, 0, 1, GUIDED, 0, 0, 0, 0, 0))
             with pytest.raises(TimeoutError):
                 plain.wait_type("COMMAND_ACK", 1.5)

@@ -12,7 +12,7 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Generic, TypeVar
 
 import zenoh
@@ -104,8 +104,24 @@ class Bus:
     def publish_diag(self, diag: wire.DiagMessage) -> None:
         self._diag_pub.put(wire.encode_diag(diag))
 
+    def publish_diags(self, batch: Sequence[wire.DiagMessage]) -> None:
+        """Several ticks' diagnostics in one payload (`wire.encode_diags`): one message on the
+        link instead of one per tick."""
+        self._diag_pub.put(wire.encode_diags(batch))
+
     def publish_vehicle(self, vehicle: wire.VehicleMessage) -> None:
         self._vehicle_pub.put(wire.encode_vehicle(vehicle))
+
+    def publish_encoded(self, kind: str, payload: bytes) -> None:
+        """Bytes on this agent's own publisher of `kind` ("state", "diag", "vehicle"), with its
+        Zenoh options (the state's express): the bus benchmark's way to weigh another encoding
+        over the very same framing."""
+        publishers = {
+            "state": self._state_pub,
+            "diag": self._diag_pub,
+            "vehicle": self._vehicle_pub,
+        }
+        publishers[kind].put(payload)
 
     def put_raw(self, key: str, payload: bytes) -> None:
         """Publish arbitrary bytes on any key (the GCS side and tests use it)."""
@@ -193,14 +209,14 @@ class Bus:
     # --- every agent's diagnostics (the GCS, tests) ------------------------------------------
 
     def subscribe_diags(self, capacity: int) -> DiagSubscription:
-        """Every agent's diagnostics of this swarm, waiting in a ring of `capacity` inside Zenoh
-        (no GIL taken from the caller's loop) until `DiagSubscription.drain`."""
+        """Every agent's diagnostics of this swarm, waiting in a ring of `capacity` payloads
+        inside Zenoh (no GIL taken from the caller's loop) until `DiagSubscription.drain`, which
+        hands out every tick of each payload, oldest first."""
         sub = self.session.declare_subscriber(
             wire.all_diags_key(self.swarm), zenoh.handlers.RingChannel(capacity)
         )
         self._subs.append(sub)
-        return RingSubscription(sub, capacity, wire.decode_diag)
-
+        return RingSubscription(sub, capacity, wire.decode_diags)
 
     def subscribe_vehicles(self) -> VehicleSubscription:
         """Every agent's vehicle model of this swarm (rare messages: a small ring)."""
@@ -208,27 +224,28 @@ class Bus:
             wire.all_vehicles_key(self.swarm), zenoh.handlers.RingChannel(256)
         )
         self._subs.append(sub)
-        return RingSubscription(sub, 256, wire.decode_vehicle)
+        return RingSubscription(sub, 256, lambda payload: (wire.decode_vehicle(payload),))
 
 
 class RingSubscription(Generic[T]):
     """Messages of one kind from every agent, waiting in a Zenoh ring until `drain` decodes them
-    on the caller's thread; undecodable payloads are counted, not raised."""
+    on the caller's thread (a payload may hold several: a diag carries ticks); undecodable
+    payloads are counted, not raised."""
 
-    def __init__(self, sub: Any, capacity: int, decode: Callable[[bytes], T]) -> None:
+    def __init__(self, sub: Any, capacity: int, decode: Callable[[bytes], Sequence[T]]) -> None:
         self._sub, self.capacity, self._decode = sub, capacity, decode
         self.rejected = 0
 
     def drain(self, limit: int | None = None) -> list[T]:
-        """What waits now (at most `limit`, by default one ring's worth, so a flood cannot keep
-        the caller here)."""
+        """The messages of what waits now (at most `limit` payloads, by default one ring's
+        worth, so a flood cannot keep the caller here), in order."""
         out: list[T] = []
         for _ in range(self.capacity if limit is None else limit):
             sample = self._sub.try_recv()
             if sample is None:
                 break
             try:
-                out.append(self._decode(sample.payload.to_bytes()))
+                out.extend(self._decode(sample.payload.to_bytes()))
             except wire.WireError:
                 self.rejected += 1
         return out

@@ -3,7 +3,9 @@
 `mavutil` is used only for its transports (udp:, udpin:, udpout:, tcp:, serial), and its
 connection's codec is replaced by our own MAVLink 2 instance of the dialect chosen in
 `agent.mavlink.codec`, so no module globals or the MAVLINK20 environment variable decide the
-protocol. `MavlinkLink` owns the connection: heartbeat wait, stream requests, commands checked
+protocol; that codec also signs what the agent sends and, with a key, refuses what the vehicle
+sends unsigned, wrongly signed or replayed (counted in `counters`, logged at most every 5 s).
+`MavlinkLink` owns the connection: heartbeat wait, stream requests, commands checked
 against COMMAND_ACK with retries and deadlines, and setpoints. Every wait takes an `idle`
 callback that runs between polls, so the caller can publish, stream setpoints or cancel (by
 raising).
@@ -22,7 +24,14 @@ from dataclasses import dataclass
 
 from pymavlink import mavutil
 
-from agent.mavlink.codec import Message, dialect
+from agent.mavlink.codec import (
+    MavCodec,
+    Message,
+    RefusalLog,
+    SigningConfig,
+    describe_refusals,
+    dialect,
+)
 from agent.mavlink.messages import (
     ACCEPTED,
     AGENT_COMPONENT_ID,
@@ -77,7 +86,9 @@ class MavlinkLink:
     """One MAVLink connection to one vehicle (`target_system`, component 1).
 
     `clock` is the wall clock for deadlines and retries (monotonic seconds); vehicle time comes
-    from the telemetry itself."""
+    from the telemetry itself. `signing`: MAVLink 2 signing of the link (every packet sent is
+    signed; only validly signed packets are taken from the vehicle, bar the codec's
+    unsigned-allowed radio messages); `wall_clock` dates its signatures (Unix seconds)."""
 
     def __init__(
         self,
@@ -86,6 +97,8 @@ class MavlinkLink:
         source_system: int,
         baud: int = 115200,
         clock: Callable[[], float] = time.monotonic,
+        signing: SigningConfig | None = None,
+        wall_clock: Callable[[], float] = time.time,
     ) -> None:
         self.target_system = target_system
         self.source_system = source_system
@@ -97,11 +110,12 @@ class MavlinkLink:
             )  # fmt: skip
         except Exception as exc:  # pymavlink raises anything from serial, socket or parsing
             raise LinkError(f"cannot open MAVLink connection {connection!r}: {exc}") from exc
-        self._mav = dialect.MAVLink(
-            self._conn, srcSystem=source_system, srcComponent=AGENT_COMPONENT_ID
-        )
-        self._mav.robust_parsing = True
-        self._conn.mav = self._mav  # mavutil's own codec (and dialect globals) stay unused
+        self._codec = MavCodec(source_system, AGENT_COMPONENT_ID, signing, wall_clock)
+        # mavutil's own codec (and dialect globals) stay unused: ours encodes and decodes.
+        self._conn.mav = dialect.MAVLink(self._conn, source_system, AGENT_COMPONENT_ID)
+        # A UDP read is one datagram, decoded on its own; TCP and serial are byte streams.
+        self._datagrams = isinstance(self._conn, mavutil.mavudp)
+        self.refusals = RefusalLog()
         self._confirmation = 0
         self.heartbeat: Heartbeat | None = None
         self.fix: PositionFix | None = None
@@ -118,7 +132,16 @@ class MavlinkLink:
         self._setpoint_sent_ms: int | None = None
         """Vehicle time (time_boot_ms) of the latest setpoint sent."""
 
+    @property
+    def signing_enabled(self) -> bool:
+        return self._codec.signing_enabled
+
     def close(self) -> None:
+        if self.refusals.total:
+            log.warning(
+                "vehicle %d: signing refused %s packet(s) in all on this link",
+                self.target_system, describe_refusals(self.refusals.total),
+            )  # fmt: skip
         with contextlib.suppress(Exception):
             self._conn.close()
 
@@ -126,7 +149,7 @@ class MavlinkLink:
 
     def send(self, msg: Message) -> None:
         try:
-            self._mav.send(msg)
+            self._conn.write(self._codec.encode(msg))
         except OSError as exc:  # e.g. nobody listening yet on udpout; the next tick retries
             self.counters["send_errors"] += 1
             log.debug("mavlink send failed: %s", exc)
@@ -160,22 +183,30 @@ class MavlinkLink:
         data = self._read(timeout_s)
         while data:
             received = self.clock()
-            try:
-                msgs = self._mav.parse_buffer(data) or []
-            except Exception:  # pymavlink can raise beyond MAVError on hostile bytes
-                self.counters["bad"] += 1
-                msgs = []
-            for msg in msgs:
+            result = self._codec.decode(data) if self._datagrams else self._codec.feed(data)
+            self.counters["bad"] += result.bad + result.unknown
+            if result.refused:
+                self._refused(result.refused, received)
+            for msg in result.messages:
                 if self._accept(msg, received):
                     out.append(msg)
             data = self._read(0.0)
         return out
 
+    def _refused(self, refused: Counter[str], now: float) -> None:
+        self.counters.update(refused)
+        self.refusals.add(refused)
+        told = self.refusals.due(now)
+        if told:
+            log.warning(
+                "vehicle %d: signing refused %s packet(s)%s", self.target_system,
+                describe_refusals(told),
+                "; is signing set up on the autopilot, with this key?"
+                if self.counters["messages"] == 0 else "",
+            )  # fmt: skip
+
     def _accept(self, msg: Message, received_s: float) -> bool:
         kind = msg.get_type()
-        if kind == "BAD_DATA" or kind.startswith("UNKNOWN"):
-            self.counters["bad"] += 1
-            return False
         if msg.get_srcSystem() != self.target_system:
             self.counters["other_system"] += 1
             return False
@@ -430,4 +461,3 @@ class MavlinkLink:
             lambda: self.heartbeat is not None and self.heartbeat.custom_mode == wanted,
             timeout_s, f"mode {mode.value}", idle,
         )  # fmt: skip
-

@@ -29,6 +29,7 @@ The modules: `watch` (MAVLink), `monitor` (diagnostics, alerts), `table` (the st
 from agent.mavlink.messages import packet_header
 from gcs.live.monitor import (
     ALERT_CHECK_S,
+    BUS_LINK_LOST_S,
     DIAG_FRESH_S,
     DIAG_RING_CAPACITY,
     LINK_LOST_S,
@@ -65,6 +66,7 @@ from gcs.live.watch import MavlinkWatch, Vehicle
 
 __all__ = [
     "ALERT_CHECK_S",
+    "BUS_LINK_LOST_S",
     "CONTACT_CHECK_MS",
     "DIAG_FRESH_S",
     "DIAG_RING_CAPACITY",

@@ -21,6 +21,10 @@ from gcs.sim import FloatArray
 
 LINK_LOST_S = 3.0
 """Wall seconds without any message from a vehicle before it counts as lost (the run ends)."""
+BUS_LINK_LOST_S = 15.0
+"""The same for a vehicle watched only through its agent's state on the bus: over a radio link
+(loss, TCP's retransmission stalls) seconds of silence are normal, and the agents fly on their
+own regardless, so the GCS ends the run only when a vehicle stays silent this long."""
 LINK_WARN_S = 1.0
 """Wall seconds of silence before a vehicle's link is warned about."""
 STALE_AGENT_S = 1.0
@@ -30,48 +34,90 @@ LOW_SEPARATION = 2.0
 SEPARATION_CLEAR = 1.1
 """...and the warning clears only 10 % beyond that, so a pair at the limit warns once."""
 DIAG_FRESH_S = 1.0
-"""Wall seconds a diag stays the agent's current one in the frames."""
+"""Wall seconds a diag stays the agent's current one in the frames, beyond the interval between
+that agent's diags (`wire.DiagMessage.interval_ms`)."""
 ALERT_CHECK_S = 0.1
 """Wall seconds between checks for silent links and stale agents."""
 FRESH_DIAGS_MAX = 20_000
 """Diagnostics waiting for the recorder; beyond it the oldest go (nobody is taking them)."""
 DIAG_RING_CAPACITY = 4096
-"""Diagnostics waiting in Zenoh for the loop: 16 s of 50 agents at 5 Hz."""
+"""Diag payloads waiting in Zenoh for the loop: 16 s of 50 agents sending one per tick at 5 Hz,
+80 s at the agents' default 1 Hz."""
+
+
+@dataclass
+class TickCount:
+    """A count of ticks over a run (slack used, say), per agent: the larger of the guiding
+    ticks heard here and the agent's own running count, which also covers the ticks of its
+    diags lost on the way or sent before this GCS heard it."""
+
+    by_id: Counter[int] = field(default_factory=Counter)
+    total: int = 0
+    _heard: Counter[int] = field(default_factory=Counter)
+    _told: dict[int, int] = field(default_factory=dict)
+
+    def add(self, agent_id: int, heard: bool, told: int) -> None:
+        self._heard[agent_id] += heard
+        self._told[agent_id] = max(self._told.get(agent_id, 0), told)
+        count = max(self._heard[agent_id], self._told[agent_id])
+        self.total += count - self.by_id[agent_id]
+        self.by_id[agent_id] = count
 
 
 @dataclass
 class DiagLog:
-    """Agents' diagnostics from the bus (filled by `DiagFeed.drain`)."""
+    """Agents' diagnostics from the bus, one per tick (filled by `DiagFeed.drain`). The counts
+    of slack, fallback and inaccurate ticks are `TickCount`s, so a diag lost, or an agent that
+    sends its diags seldom, changes none."""
 
     latest: dict[int, tuple[wire.DiagMessage, float]] = field(default_factory=dict)
     solver_ms: list[float] = field(default_factory=list)
     tick_ms: list[float] = field(default_factory=list)
-    slack_ticks: int = 0
-    fallback_ticks: int = 0
-    inaccurate_ticks: int = 0
-    slack_by_id: Counter[int] = field(default_factory=Counter)
-    fallback_by_id: Counter[int] = field(default_factory=Counter)
+    """Of every guiding tick heard."""
+    slack: TickCount = field(default_factory=TickCount)
+    fallback: TickCount = field(default_factory=TickCount)
+    inaccurate: TickCount = field(default_factory=TickCount)
     safety_overrides_by_id: dict[int, int] = field(default_factory=dict)
     """Each agent's own count of setpoints its safety layer replaced (the latest it sent)."""
     fresh: deque[wire.DiagMessage] = field(default_factory=lambda: deque(maxlen=FRESH_DIAGS_MAX))
     """Every diag not yet recorded (`take_fresh`)."""
     lock: threading.Lock = field(default_factory=threading.Lock)
 
+    @property
+    def slack_ticks(self) -> int:
+        return self.slack.total
+
+    @property
+    def fallback_ticks(self) -> int:
+        return self.fallback.total
+
+    @property
+    def inaccurate_ticks(self) -> int:
+        return self.inaccurate.total
+
+    @property
+    def slack_by_id(self) -> Counter[int]:
+        return self.slack.by_id
+
+    @property
+    def fallback_by_id(self) -> Counter[int]:
+        return self.fallback.by_id
+
     def add(self, diag: wire.DiagMessage, now: float) -> None:
+        """One tick's diag (the ticks of a payload in order, oldest first)."""
         with self.lock:
             self.latest[diag.id] = (diag, now)
             self.fresh.append(diag)
             overrides = self.safety_overrides_by_id.get(diag.id, 0)
             self.safety_overrides_by_id[diag.id] = max(overrides, diag.safety_overrides)
-            if diag.status != "guiding":
-                return
-            self.solver_ms.append(diag.solver_ms)
-            self.tick_ms.append(diag.tick_ms)
-            self.slack_ticks += diag.slack_used
-            self.fallback_ticks += diag.fallback
-            self.inaccurate_ticks += diag.solver_status == "inaccurate"
-            self.slack_by_id[diag.id] += diag.slack_used
-            self.fallback_by_id[diag.id] += diag.fallback
+            guiding = diag.status == "guiding"
+            if guiding:
+                self.solver_ms.append(diag.solver_ms)
+                self.tick_ms.append(diag.tick_ms)
+            self.slack.add(diag.id, guiding and diag.slack_used, diag.slack_ticks)
+            self.fallback.add(diag.id, guiding and diag.fallback, diag.fallback_ticks)
+            inaccurate = guiding and diag.solver_status == "inaccurate"
+            self.inaccurate.add(diag.id, inaccurate, diag.inaccurate_ticks)
 
     def take_fresh(self) -> list[wire.DiagMessage]:
         with self.lock:
@@ -80,10 +126,15 @@ class DiagLog:
         return out
 
     def current(self, now: float) -> dict[int, wire.DiagMessage]:
-        """Each agent's latest diag, if heard within DIAG_FRESH_S of `now`."""
+        """Each agent's latest diag, if heard within DIAG_FRESH_S (plus the agent's interval
+        between diags) of `now`."""
         with self.lock:
             latest = dict(self.latest)
-        return {k: diag for k, (diag, heard) in latest.items() if now - heard <= DIAG_FRESH_S}
+        return {
+            k: diag
+            for k, (diag, heard) in latest.items()
+            if now - heard <= DIAG_FRESH_S + diag.interval_ms / 1000.0
+        }
 
     def heard(self) -> dict[int, float]:
         """When each agent's latest diag came."""
@@ -118,16 +169,19 @@ class DiagFeed:
         self._sub = bus.subscribe_diags(DIAG_RING_CAPACITY)
 
     def drain(self) -> None:
-        """Add what waits, at most a ring's worth: a flood cannot hold the watch loop here."""
+        """Add what waits (every tick of each payload), at most a ring's worth of payloads: a
+        flood cannot hold the watch loop here."""
         now = self.clock()
         for diag in self._sub.drain():
             self.diags.add(diag, now)
 
 
 def lost_link(vehicles: Mapping[int, Vehicle], now: float) -> str | None:
-    """Why a vehicle counts as lost (heard, then silent for over LINK_LOST_S), or None."""
+    """Why a vehicle counts as lost (heard, then silent for over LINK_LOST_S, or
+    BUS_LINK_LOST_S if watched through the bus), or None."""
     for k, v in vehicles.items():
-        if v.heard_at > -math.inf and now - v.heard_at > LINK_LOST_S:
+        limit = BUS_LINK_LOST_S if v.via_bus else LINK_LOST_S
+        if v.heard_at > -math.inf and now - v.heard_at > limit:
             what = "no position from its agent" if v.via_bus else "no MAVLink"
             return f"vehicle {k}: {what} for {now - v.heard_at:.1f} s"
     return None

@@ -53,6 +53,13 @@ class JoinSettings:
     secured swarm the `gcs` member's file of `swarm-gcs certs`)."""
 
 
+def _loopback_agent_args(scenario: Scenario) -> tuple[str, ...]:
+    """What the GCS adds to the agents it starts itself: hold on abort, and, their bus being
+    loopback rather than a radio, diagnostics every tick (full detail in the recording)."""
+    tick_hz = 1.0 / scenario.params.sample_period_s
+    return ("--abort-action", "hold", "--diag-hz", f"{tick_hz:g}")
+
+
 class _StartError(Exception):
     """The fleet or the bus session could not be started."""
 
@@ -71,6 +78,8 @@ def run_live(
     finish: Callable[[RunSummary], None] | None = None,
     clock: Callable[[], float] = time.monotonic,
     join: JoinSettings | None = None,
+    mavlink_signing: bool = True,
+    mavlink_keys: Path | None = None,
 ) -> RunSummary:
     """Fly one live run; returns its summary (the `swarm-gcs sim` row plus `outcome`,
     `reason` and `recording`). Ends every child process before returning, on any exit.
@@ -79,7 +88,9 @@ def run_live(
     already running under that swarm name on that bus (nothing is started); extra_sinks: a
     live viewer besides DIR/run.rrd; finish: called with the summary before the signal handlers are
     restored, so what it writes cannot be cut short by a second Ctrl-C or SIGTERM; clock: the
-    wall clock of the run, its bus session and its diagnostics."""
+    wall clock of the run, its bus session and its diagnostics; mavlink_signing: sign the
+    fleet it starts (fresh keys per vehicle); mavlink_keys: attached, the vehicles' keys
+    (vehicle-<k>.key)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     # Started here: a fresh key space, so no stray swarm can join in.
     swarm = join.swarm if join is not None else f"live-{uuid.uuid4().hex[:8]}"
@@ -103,7 +114,7 @@ def run_live(
                     else:
                         launcher, bus, watch, feed = _start(
                             stack, scenario, seed, out_dir, speedup, swarm, attach, diags,
-                            autopilot, clock,
+                            autopilot, clock, mavlink_signing, mavlink_keys,
                         )  # fmt: skip
                 except (RuntimeError, OSError, BusConfigError) as exc:
                     raise _StartError(f"could not start the swarm: {exc}") from exc
@@ -157,14 +168,16 @@ def _start(
     diags: DiagLog,
     autopilot: str,
     clock: Callable[[], float],
+    sign: bool,
+    key_dir: Path | None,
 ) -> tuple[AgentProcesses, Bus, MavlinkWatch, DiagFeed]:
     """The fleet (unless attached), the GCS's bus session, its feed of the agents'
     diagnostics (into `diags`) and its MAVLink watch, each registered on `stack` to be ended.
     The agents start later, once their vehicles are heard."""
     launcher = stack.enter_context(
         SwarmLauncher(
-            out_dir, swarm, scenario, speedup, seed, agent_args=("--abort-action", "hold"),
-            attach=attach, fleet_args=("--autopilot", autopilot),
+            out_dir, swarm, scenario, speedup, seed, agent_args=_loopback_agent_args(scenario),
+            attach=attach, fleet_args=("--autopilot", autopilot), sign=sign, key_dir=key_dir,
         )
     )  # fmt: skip
     if not attach:
@@ -182,7 +195,10 @@ def _start(
     feed = DiagFeed(bus, diags, clock)
     addresses = launcher.addresses
     bus_watched = [k for k in range(1, launcher.n + 1) if k not in addresses]
-    watch = MavlinkWatch(addresses, launcher.origin, bus_watched=bus_watched)
+    # Signed vehicles: the GCS's own links sign too, and refuse what is not validly signed.
+    watch = MavlinkWatch(
+        addresses, launcher.origin, bus_watched=bus_watched, signing=launcher.signing
+    )
     stack.callback(watch.close)
     return launcher, bus, watch, feed
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 import subprocess
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Literal, Protocol, TextIO
@@ -18,7 +19,15 @@ from agent.bus.session import VehicleSubscription
 from agent.guidance.geometry import heading_vector
 from agent.guidance.saa import d_mean, swarm_topology
 from agent.scenario import Scenario
-from gcs.live.monitor import Alert, Alerts, DiagFeed, DiagLog, diag_values, lost_link
+from gcs.live.monitor import (
+    DIAG_FRESH_S,
+    Alert,
+    Alerts,
+    DiagFeed,
+    DiagLog,
+    diag_values,
+    lost_link,
+)
 from gcs.live.table import status_table
 from gcs.live.watch import MavlinkWatch
 from gcs.metrics import RunMetrics
@@ -35,6 +44,25 @@ vehicle found no way left to the target and held."""
 STATUS_EVERY_S = 1.0
 CONTACT_CHECK_MS = round(1000.0 * PHYSICS_SUBSTEP_S)
 """Vehicle milliseconds between contact checks at most: the in-process simulator's step."""
+COMMAND_FILL_FRAMES = 256
+"""Frames whose commands a diag heard late may still complete (51 s of 5 Hz frames, beyond any
+agent's interval between diags)."""
+
+
+@dataclass
+class _FlightRow:
+    """A frame's row of the flight metrics (`RunMetrics.flight`), whose commands come from the
+    agents' diags: for each agent its newest tick at or before the frame, whenever it is heard
+    (an agent sends its diags a second apart, so most come after the frame)."""
+
+    index: int
+    """Its place in `RunMetrics.flight`."""
+    vehicle_ms: int
+    """The vehicles' time at the frame."""
+    rows: dict[int, int]
+    """Agent id -> its row in the frame."""
+    used_ms: dict[int, int]
+    """Agent id -> time of the tick whose command the row holds (none yet: absent)."""
 
 
 @dataclass
@@ -109,6 +137,10 @@ class LiveRun:
     _last_print: float = -math.inf
     _overriding: dict[int, bool] = field(default_factory=dict)
     """Whether each agent's latest diag said its safety layer overrode the MPC."""
+    _flight_rows: deque[_FlightRow] = field(
+        default_factory=lambda: deque(maxlen=COMMAND_FILL_FRAMES)
+    )
+    """The latest frames' flight rows, whose commands later diags complete."""
 
     @property
     def ids(self) -> list[int]:
@@ -219,6 +251,7 @@ class LiveRun:
         command = np.full((n, 2), np.nan)
         avoiding = np.zeros(n, dtype=bool)
         current = self.diags.current(self.clock())
+        used_ms: dict[int, int] = {}
         for row, k in enumerate(self.ids):
             if k not in current:
                 continue  # no current diag: NaN rather than a stale solution
@@ -227,6 +260,7 @@ class LiveRun:
             predicted[row, : path.shape[0]] = path
             solve_ms[row] = diag.solver_ms
             slack[row], fallback[row] = diag.slack_used, diag.fallback
+            used_ms[k] = diag.time_boot_ms
             if diag.status == "guiding":  # otherwise no command was flown this tick
                 command[row] = diag.command
                 avoiding[row] = diag.active_constraints > 0
@@ -247,6 +281,12 @@ class LiveRun:
         self.metrics.observe_flight(
             self.time_s, positions, velocities, command[:, 0], command[:, 1], avoiding
         )
+        self._flight_rows.append(
+            _FlightRow(
+                len(self.metrics.flight) - 1, self.vehicle_time_ms(),
+                {k: row for row, k in enumerate(self.ids)}, used_ms,
+            )
+        )  # fmt: skip
         self.last_frame = SwarmFrame(
             time_s=self.time_s,
             positions=positions,
@@ -274,8 +314,32 @@ class LiveRun:
             if t >= 0.0:
                 self.recorder.log_diag(t, diag.id, diag_values(diag))
             if diag.overridden and not self._overriding.get(diag.id, False):
-                self.event(SAFETY_OVERRIDE_EVENT, diag.id, level="WARN")
+                # at its own tick, as the simulator records it: the diag may come a second late
+                self.recorder.log_event(
+                    max(t, 0.0), SAFETY_OVERRIDE_EVENT, level="WARN", agent_id=diag.id
+                )
             self._overriding[diag.id] = diag.overridden
+            self._fill_commands(diag)
+
+    def _fill_commands(self, diag: wire.DiagMessage) -> None:
+        """Put a tick heard after the frames it belongs to into their flight rows: a frame's
+        command from an agent is that of its newest tick at or before the frame (within
+        DIAG_FRESH_S of vehicle time), as if every diag had come at once."""
+        fresh_ms = 1000.0 * DIAG_FRESH_S
+        for row in reversed(self._flight_rows):
+            if diag.time_boot_ms > row.vehicle_ms:
+                break  # this frame and every earlier one came before the tick
+            if row.vehicle_ms - diag.time_boot_ms > fresh_ms:
+                continue  # too old a tick for this frame
+            used = row.used_ms.get(diag.id)
+            if diag.id not in row.rows or (used is not None and diag.time_boot_ms <= used):
+                continue
+            row.used_ms[diag.id] = diag.time_boot_ms
+            _, _, _, u_speed, u_heading, avoiding = self.metrics.flight[row.index]
+            i = row.rows[diag.id]
+            guiding = diag.status == "guiding"  # otherwise no command was flown that tick
+            u_speed[i], u_heading[i] = diag.command if guiding else (math.nan, math.nan)
+            avoiding[i] = guiding and diag.active_constraints > 0
 
     def _alert(self, changes: list[Alert]) -> None:
         """Record and say each alert that started or cleared."""

@@ -8,13 +8,14 @@ import math
 import selectors
 import socket
 import time
-from collections.abc import Callable, Iterable
+from collections import Counter
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import cast
 
 from agent import frames
 from agent.bus import wire
-from agent.mavlink.codec import MavCodec, Message, dialect
+from agent.mavlink.codec import MavCodec, Message, RefusalLog, SigningConfig, dialect
 from agent.mavlink.messages import gcs_heartbeat, own_state, packet_header, position_fix
 from agent.mavlink.modes import mode_name
 
@@ -59,7 +60,14 @@ class MavlinkWatch:
     selector. Only heartbeats and positions are decoded (`DECODED_MESSAGES`): a datagram of one
     other packet counts as link activity from its header alone, which at 50 vehicles saves most
     of the watch's CPU. `bus_watched` vehicles have no socket: their agents' states fill them
-    (`apply_state`)."""
+    (`apply_state`).
+
+    `signing`: vehicle k's MAVLink 2 signing, by id. A signed link signs the GCS's heartbeats
+    and stream requests, and takes from the vehicle only validly signed packets (also for link
+    activity: a forged packet cannot keep a lost vehicle looking alive); refusals are counted
+    in `refusals`. Without a key for it, a vehicle is read as it comes, signed or not (the
+    built-in SITL streams a signed vehicle's telemetry to an unsigned ground station too, but
+    refuses its stream requests)."""
 
     def __init__(
         self,
@@ -67,6 +75,7 @@ class MavlinkWatch:
         origin: frames.GeoPoint,
         *,
         bus_watched: Iterable[int] = (),
+        signing: Mapping[int, SigningConfig] | None = None,
     ) -> None:
         self.origin = origin
         self.vehicles = {k: Vehicle() for k in addresses}
@@ -80,10 +89,12 @@ class MavlinkWatch:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.bind(("127.0.0.1", 0))
             sock.setblocking(False)  # each ready socket is read until it is empty
-            self._codecs[k] = MavCodec(255, 190, None, time.time)
+            self._codecs[k] = MavCodec(255, 190, (signing or {}).get(k), time.time)
             self._links[sock] = (k, address, self._codecs[k])
             self._selector.register(sock, selectors.EVENT_READ, k)
         self._last_hello = -math.inf
+        self.refusals = {k: RefusalLog() for k in self._codecs}
+        """Packets each vehicle's signing refused."""
 
     def close(self) -> None:
         self._selector.close()
@@ -148,16 +159,23 @@ class MavlinkWatch:
         packet a datagram); anything else is, in full."""
         header = packet_header(data)
         v = self.vehicles[k]
+        codec = self._codecs[k]
         if (
             header is not None
             and header.size == len(data)
             and header.msg_id not in DECODED_MESSAGES
         ):
-            if v.system_id is not None and header.system == v.system_id:
+            refusal = codec.check(data)  # a signature is checked without decoding the payload
+            if refusal is not None:
+                self.refusals[k].add(Counter({refusal: 1}))
+            elif v.system_id is not None and header.system == v.system_id:
                 v.heard_at = now  # as _apply: only the vehicle's own messages count
             return False
         moved = False
-        for msg in self._codecs[k].decode(data).messages:
+        result = codec.decode(data)
+        if result.refused:
+            self.refusals[k].add(result.refused)
+        for msg in result.messages:
             moved |= self._apply(v, k, msg, now)
         return moved
 

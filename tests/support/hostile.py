@@ -1,8 +1,11 @@
 """Hostile-message makers for fuzzing: well-formed MAVLink messages with hostile field values
-(`hostile_message`) and a flood of hostile payloads on the swarm bus (`flood`)."""
+(`hostile_message`), bus payloads no encoder of this schema sends (`forge_state`; an agent of
+schema 3's JSON, `schema3_state` and `schema3_diag`) and a flood of hostile payloads on the swarm
+bus (`flood`)."""
 
 from __future__ import annotations
 
+import json
 import math
 import threading
 import time
@@ -14,10 +17,12 @@ import numpy as np
 from agent.bus import Bus, wire
 from agent.mavlink.codec import Message, dialect
 
-__all__ = ["flood", "hostile_message"]
+__all__ = ["flood", "forge_state", "hostile_message", "schema3_diag", "schema3_state"]
 
 _HOSTILE_FLOATS = (math.nan, math.inf, -math.inf, 1e38, -1e38, 0.0, 1.0, -1.0, 4.0, 10.0, 21196.0)
 _COMMANDS = (400, 22, 21, 20, 176, 511, 512, 510, 520, 410, 519, 246, 65535)
+_NOT_SEQ = [i for i in range(wire.STATE_SIZE) if not 5 <= i < 9]
+"""Offsets of a binary state outside its sequence number (bytes 5..8)."""
 
 
 def hostile_message(rng: np.random.Generator, target: int) -> Message:
@@ -64,6 +69,50 @@ def hostile_message(rng: np.random.Generator, target: int) -> Message:
     return d.MAVLink_timesync_message(i(0, 2**62), i(-(2**62), 2**62))
 
 
+def forge_state(real: wire.StateMessage, **codes: int) -> bytes:
+    """The binary state of `real` with some fields replaced by raw wire codes (names of
+    `wire.STATE_FIELDS`, e.g. x=10**9, flags=0x80, version=7): what no encoder would send."""
+    codes_now = wire.STATE_STRUCT.unpack(wire.encode_state(real))
+    fields = dict(zip(wire.STATE_FIELDS, codes_now, strict=True))
+    unknown = set(codes) - set(fields)
+    assert not unknown, f"no such state field(s): {sorted(unknown)}"
+    fields.update(codes)
+    return wire.STATE_STRUCT.pack(*fields.values())
+
+
+def schema3_state(m: wire.StateMessage) -> bytes:
+    """The state as an agent of schema 3 sent it (JSON): what a mismatched agent sends."""
+    return _schema3(
+        "state",
+        {
+            "id": m.id, "seq": m.seq, "t": m.time_boot_ms, "x": m.x, "y": m.y,
+            "lat": m.lat_deg, "lon": m.lon_deg, "alt": m.alt_m, "V": m.speed,
+            "psi": m.heading, "vx": m.vx, "vy": m.vy, "status": m.status, "mode": m.mode,
+            "armed": m.armed,
+        },
+    )  # fmt: skip
+
+
+def schema3_diag(m: wire.DiagMessage) -> bytes:
+    """The diag as an agent of schema 3 sent it (JSON, one per tick)."""
+    return _schema3(
+        "diag",
+        {
+            "id": m.id, "seq": m.seq, "t": m.time_boot_ms, "status": m.status,
+            "tick_ms": m.tick_ms, "solver_ms": m.solver_ms, "solver_status": m.solver_status,
+            "slack": m.slack_used, "fallback": m.fallback, "active": m.active_constraints,
+            "neighbours": list(m.visible_neighbours), "predicted": [list(p) for p in m.predicted],
+            "missed": m.missed_deadlines, "rejected": dict(m.rejected),
+            "u": list(m.command), "sp": list(m.setpoint), "so": m.safety_overrides,
+            "sx": m.overridden,
+        },
+    )  # fmt: skip
+
+
+def _schema3(kind: str, body: dict[str, object]) -> bytes:
+    return json.dumps({"v": 3, "kind": kind, **body}, separators=(",", ":")).encode()
+
+
 def flood(
     bus: Bus,
     swarm: str,
@@ -73,34 +122,38 @@ def flood(
     rng: np.random.Generator,
     rate_hz: float = 500.0,
 ) -> int:
-    """Publish hostile payloads on the victims' state keys until stopped: random bytes, NaN,
-    wrong types, kinds and versions, spoofed ids, replays of real states and forged far-ahead
+    """Publish hostile payloads on the victims' state keys until stopped: random bytes, real
+    states with bits flipped, cut short or with out-of-range codes and reserved bits, schema 3's
+    JSON and a future version, a diag, spoofed ids, replays of real states and forged far-ahead
     sequence numbers, about `rate_hz` a second. Returns how many were sent."""
     i = 0
-    version = f'"v":{wire.SCHEMA_VERSION}'
     while not stop.is_set():
         i += 1
         k = victims[i % len(victims)]
         real = captured().get(k)
-        choice = i % 8
+        choice = (i // len(victims)) % 9  # every victim gets every kind
         payload: bytes
         if real is None or choice == 0:
             payload = rng.bytes(int(rng.integers(0, 300)))
-        elif choice == 1:
-            payload = wire.encode_state(real).replace(b'"x":', b'"x":NaN,"q":', 1)
-        elif choice == 2:
-            payload = f'{{{version},"kind":"state","id":"one"}}'.encode()
-        elif choice == 3:
-            payload = wire.encode_state(real).replace(version.encode(), b'"v":7')
+        elif choice == 1:  # a bit flipped (not in seq: that would be a well-formed spoof)
+            flipped = bytearray(wire.encode_state(real))
+            flipped[_NOT_SEQ[int(rng.integers(0, len(_NOT_SEQ)))]] ^= 1 << int(rng.integers(0, 8))
+            payload = bytes(flipped)  # refused, or a replay of the real one
+        elif choice == 2:  # a code out of range, or a reserved bit set
+            payload = forge_state(real, x=2**31 - 1) if i % 2 else forge_state(real, flags=0x80)
+        elif choice == 3:  # a mismatched agent: schema 3's JSON, or a version from the future
+            payload = schema3_state(real) if i % 2 else forge_state(real, version=7)
         elif choice == 4:  # a replay of a real, already delivered state
             payload = wire.encode_state(real)
         elif choice == 5:  # forged far-ahead sequence number and position
             payload = wire.encode_state(replace(real, seq=real.seq + 10**6, x=0.0, y=0.0))
         elif choice == 6:
-            payload = b"[" * 5000
+            payload = wire.encode_state(real)[: int(rng.integers(0, wire.STATE_SIZE))]
+        elif choice == 7:  # another agent's id on this key
+            payload = wire.encode_state(replace(real, id=k % wire.MAX_AGENT_ID + 1))
         else:
             payload = wire.encode_diag(
-                wire.DiagMessage(k, i, 0, "guiding", 0.0, 0.0, "x", False, False, 0, (), (), 0)
+                wire.DiagMessage(k, i, 0, "guiding", 0.0, 0.0, "solved", False, False, 0, (), (), 0)
             )
         bus.put_raw(wire.state_key(swarm, k), payload)
         if i % 10 == 0:

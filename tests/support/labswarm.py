@@ -176,8 +176,8 @@ class LabSwarm:
             self._wait_for("router", "routing the swarm's bus", ROUTER_UP_S)
             router = f"tcp/{self.gcs.ip}:{ROUTER_PORT}"
             args = {k: ["--zenoh-mode", "client", "--zenoh-connect", router] for k in self.vehicles}
-            # The GCS is on the router's host: its own link is local, not a radio's.
-            args[0] = ["--zenoh-mode", "client", "--zenoh-connect", f"tcp/127.0.0.1:{ROUTER_PORT}"]
+            # The GCS is on the router's host: it dials the router itself, not its relay.
+            args[0] = ["--zenoh-mode", "client", "--zenoh-connect", router_listen]
             return args
         members = {0: self.gcs, **self.vehicles}
         listens = {

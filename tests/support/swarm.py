@@ -122,7 +122,10 @@ class SwarmRun:
         )
         self.diag_feed = self.observer.subscribe_diags(4096)
         self.truth = {
-            k: self._stack.enter_context(UdpClient(self.fleet.addresses[k]))
+            # signed with the run's key (the launcher signs its fleet), so it may command too
+            k: self._stack.enter_context(
+                UdpClient(self.fleet.addresses[k], signing=self.launcher.signing.get(k))
+            )
             for k in range(1, self.n + 1)
         }
         for client in self.truth.values():
