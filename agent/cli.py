@@ -87,7 +87,14 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument(
         "--peer-drop", type=float, default=3.0, metavar="S",
-        help="vehicle seconds after which a silent peer is dropped",
+        help="vehicle seconds after which a silent peer leaves the mesh (it stays a static "
+        "threat for a while)",
+    )  # fmt: skip
+    p.add_argument(
+        "--peer-clock", choices=("own", "shared"), default="own",
+        help="shared: every vehicle's time_boot_ms counts from one boot (one sitl-fleet, or "
+        "synchronised autopilots), so a peer state's age is known whole; own (default): each "
+        "vehicle booted at its own time, and only the delay beyond the least seen is known",
     )  # fmt: skip
     p.add_argument(
         "--stream-rate", type=float, default=20.0, metavar="HZ",
@@ -194,6 +201,7 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         telemetry_timeout_s=_positive(args.telemetry_timeout, "--telemetry-timeout"),
         peer_stale_s=stale,
         peer_drop_s=drop,
+        peer_clock=args.peer_clock,
         stream_rate_hz=args.stream_rate,
         diag_hz=_positive(args.diag_hz, "--diag-hz"),
         preflight_timeout_s=_positive(args.preflight_timeout, "--preflight-timeout"),

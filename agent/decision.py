@@ -158,6 +158,7 @@ class Guidance:
                 0, positions, speeds, headings, self.spec.mission, self.mpc,
                 topology=topology, setpoint_velocity=base,
                 waypoint=None if route.direct else route.waypoint,
+                ages=np.concatenate([[0.0], peers.ages]), lost=peers.lost,
             )  # fmt: skip
         except Exception:
             # The MPC has its own fallback for an infeasible QP; this is for anything else.

@@ -33,7 +33,7 @@ from agent.mavlink.link import Heartbeat, LinkError, MavlinkLink, ShutdownError
 from agent.mavlink.messages import OwnState, own_state
 from agent.mavlink.modes import Autopilot, FlightMode, custom_mode, mode_label
 from agent.mission import MissionSpec
-from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerTable
+from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerClock, PeerTable
 from agent.vehicle import (
     ARDUCOPTER_PARAMS,
     DEFAULT_RESPONSE,
@@ -115,7 +115,11 @@ class AgentConfig:
     peer_stale_s: float = PEER_STALE_S
     """Vehicle seconds after which a silent peer is only a prediction."""
     peer_drop_s: float = PEER_DROP_S
-    """Vehicle seconds after which a silent peer is forgotten."""
+    """Vehicle seconds after which a silent peer leaves the mesh (a static threat a while)."""
+    peer_clock: PeerClock = "own"
+    """Whether the peers' vehicle clocks are this vehicle's ("shared": one SITL process, or
+    synchronised autopilots), so a state's age is known whole; "own": each booted at its own
+    time, and only the delay beyond the least seen from a peer is known."""
     stream_rate_hz: float = 20.0
     heartbeat_timeout_s: float = 30.0
     preflight_timeout_s: float = 180.0
@@ -180,7 +184,9 @@ class Agent:
         self.link = (link_factory or _default_link)(config)
         self.bus = (bus_factory or _default_bus)(config, self.vehicle_time_s)
         self.spec = config.mission
-        self.peers = PeerTable(config.agent_id, config.peer_stale_s, config.peer_drop_s)
+        self.peers = PeerTable(
+            config.agent_id, config.peer_stale_s, config.peer_drop_s, clock=config.peer_clock
+        )
         self.guidance: Guidance | None = None
         self._mission_msg: wire.MissionMessage | None = None
         """The bus message the mission came from (None: from a file)."""

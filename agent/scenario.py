@@ -158,16 +158,84 @@ class SwarmSpec:
 VehicleModel = Literal["ideal", "sitl"]
 
 
+PeerClock = Literal["shared", "own"]
+
+
+@dataclass(frozen=True)
+class LinkOptions:
+    """One `[[sim.links]]` table: the links of some vehicles impaired unlike the rest, as the
+    network lab impairs one host's link. A field left out keeps the `[sim]` value."""
+
+    ids: tuple[int, ...]
+    """The vehicles (1..n) whose links these are."""
+    loss_probability: float | None = None
+    """Share of the messages lost on each of these links, each way. A message between two
+    listed vehicles crosses both links (the lab's rules on both bridge ports): the shares
+    compound, 1 - (1 - p_a)(1 - p_b)."""
+    latency_s: float | None = None
+    """One-way delay of every message to or from these vehicles (the lab's relay in front of
+    the host); between two listed vehicles, the larger."""
+    jitter_s: float | None = None
+    """Spread of that delay, +- uniform per message; between two listed vehicles, the larger."""
+    bandwidth_bps: float | None = None
+    """Cap on each of these links, each way, bits per second."""
+
+    def __post_init__(self) -> None:
+        _check(len(self.ids) > 0, "ids", "must list at least one vehicle")
+        _check(all(i >= 1 for i in self.ids), "ids", "must be vehicle ids 1..n")
+        _check(len(set(self.ids)) == len(self.ids), "ids", "must not repeat a vehicle")
+        _check(
+            any(v is not None for v in (self.loss_probability, self.latency_s, self.jitter_s,
+                                        self.bandwidth_bps)),
+            "ids", "has no loss_probability, latency_s, jitter_s or bandwidth_bps to set",
+        )  # fmt: skip
+        _check_link_values(self.loss_probability, self.latency_s, self.jitter_s,
+                           self.bandwidth_bps)  # fmt: skip
+
+
+def _check_link_values(
+    loss: float | None, latency: float | None, jitter: float | None, bandwidth: float | None
+) -> None:
+    if loss is not None:
+        _check(0.0 <= loss <= 1.0, "loss_probability", "must lie within [0, 1]")
+    if latency is not None:
+        _check(latency >= 0.0, "latency_s", "must not be negative")
+    if jitter is not None:
+        _check(jitter >= 0.0, "jitter_s", "must not be negative")
+    if bandwidth is not None:
+        _check(bandwidth > 0.0, "bandwidth_bps", "must be positive")
+
+
 @dataclass(frozen=True)
 class SimOptions:
-    """How the in-process simulator degrades the links between agents (the `[sim]` table)."""
+    """How the in-process simulator degrades the links between agents (the `[sim]` table).
+
+    Every state message from one vehicle to another (each receiver its own copy, as Zenoh's
+    peer-to-peer links carry it) is lost with `loss_probability`, else arrives `latency_s`
+    +- `jitter_s` later, never before the message sent before it on the same link (TCP keeps
+    a link's order), at the first tick at or after that time; each vehicle's link carries at
+    most `bandwidth_bps` each way, the excess dropped. `[[sim.links]]` tables set these for
+    some vehicles' links (`LinkOptions`)."""
 
     comm_range_m: float = math.inf
     """Agents farther apart than this do not hear each other; inf: unlimited."""
     latency_s: float = 0.0
-    """Delay of every state message between agents."""
+    """One-way delay of every state message between agents."""
     loss_probability: float = 0.0
-    """Probability that one state message is lost, in [0, 1]."""
+    """Probability that one state message to one receiver is lost, in [0, 1]."""
+    jitter_s: float = 0.0
+    """Spread of the delay: each message's is latency_s + uniform(-jitter_s, +jitter_s), at
+    least 0 (the network lab's relay)."""
+    bandwidth_bps: float = math.inf
+    """Cap on every vehicle's link, each way, in bits per second on the wire (the lab's tbf);
+    inf: none."""
+    links: tuple[LinkOptions, ...] = ()
+    """Per-vehicle link settings (`[[sim.links]]`)."""
+    peer_clock: PeerClock = "shared"
+    """Whose clock a state's time is on: "shared" (the simulator's one clock, as a swarm with
+    synchronised clocks has: each agent ages a state from when it was measured, latency
+    included) or "own" (every vehicle booted at its own time, as one `sitl-fleet` per
+    vehicle: the agents estimate each peer's clock offset, `agent.peers.PeerTable`)."""
     vehicle: VehicleModel = "ideal"
     """"ideal": eq. 1 flies the guidance inputs exactly (the paper); "sitl": the built-in SITL's
     closed loop follows the agent's velocity setpoints, as in a live run."""
@@ -176,8 +244,11 @@ class SimOptions:
 
     def __post_init__(self) -> None:
         _check(self.comm_range_m > 0.0, "comm_range_m", "must be positive")
-        _check(self.latency_s >= 0.0, "latency_s", "must not be negative")
-        _check(0.0 <= self.loss_probability <= 1.0, "loss_probability", "must lie within [0, 1]")
+        _check_link_values(self.loss_probability, self.latency_s, self.jitter_s,
+                           self.bandwidth_bps)  # fmt: skip
+        listed = [i for link in self.links for i in link.ids]
+        twice = sorted({i for i in listed if listed.count(i) > 1})
+        _check(not twice, "links", f"list vehicle(s) {twice} more than once")
         _check(
             0.0 <= self.actuation_delay_s <= MAX_ACTUATION_DELAY_S,
             "actuation_delay_s",
@@ -204,11 +275,11 @@ class GeoOptions:
 
 
 AGENT_WIRING_FLAGS = (
-    "--id", "--mavlink", "--swarm", "--target-system", "--mission",
+    "--id", "--mavlink", "--swarm", "--target-system", "--mission", "--signing-key",
     "--zenoh-mode", "--zenoh-connect", "--zenoh-listen", "--zenoh-config",
 )  # fmt: skip
-"""swarm-agent options the launcher sets itself (its wiring of each agent to its vehicle, the
-bus and the mission): refused in extra agent arguments."""
+"""swarm-agent options the launcher sets itself (its wiring of each agent to its vehicle, its
+vehicle's signing key, the bus and the mission): refused in extra agent arguments."""
 
 
 def refused_agent_arg(arg: str) -> str | None:
@@ -292,6 +363,13 @@ class Scenario:
         else:
             self._check_positions(swarm.positions)
         self._check_flyable()
+        for i, link in enumerate(self.sim.links):
+            beyond = [k for k in link.ids if k > swarm.n]
+            _check(
+                not beyond,
+                "ids",
+                f"of sim links[{i}] name vehicle(s) {beyond} beyond n = {swarm.n}",
+            )
         speed = self.initial_speed_mps
         _check(
             self.vehicle.speed_min_mps <= speed <= self.vehicle.speed_max_mps,
@@ -430,15 +508,35 @@ def load_scenario(path: Path, defaults_path: Path | None = None) -> Scenario:
     values["vehicle"] = _build(
         VehicleLimits, {**base_vehicle, **_table(doc, "vehicle", where)}, f"{where} [vehicle]"
     )
-    sim = dict(_table(doc, "sim", where))
-    # coerce_value refuses non-finite numbers; an infinite range is the default, so drop it.
-    if sim.get("comm_range_m") == math.inf:
-        del sim["comm_range_m"]
-    values["sim"] = _build(SimOptions, sim, f"{where} [sim]")
+    values["sim"] = _sim_options(_table(doc, "sim", where), f"{where} [sim]")
     values["geo"] = _build(GeoOptions, _table(doc, "geo", where), f"{where} [geo]")
     values["agent"] = _build(AgentOptions, _table(doc, "agent", where), f"{where} [agent]")
     try:
         return Scenario(**values)
+    except ConfigError as err:
+        raise ConfigError(f"{where}: {err}") from None
+
+
+def _sim_options(table: Mapping[str, Any], where: str) -> SimOptions:
+    """The `[sim]` table with its `[[sim.links]]` array of tables."""
+    sim = dict(table)
+    # coerce_value refuses non-finite numbers; an unlimited range or bandwidth is the
+    # default, so drop it.
+    for key in ("comm_range_m", "bandwidth_bps"):
+        if sim.get(key) == math.inf:
+            del sim[key]
+    links = sim.pop("links", [])
+    if not isinstance(links, list) or not all(isinstance(t, Mapping) for t in links):
+        raise ConfigError(f"{where}: 'links' must be an array of tables ([[sim.links]])")
+    built = []
+    for i, link in enumerate(links):
+        link = dict(link)
+        if link.get("bandwidth_bps") == math.inf:
+            del link["bandwidth_bps"]
+        built.append(_build(LinkOptions, link, f"{where} links[{i}]"))
+    options = _build(SimOptions, sim, where)
+    try:
+        return dataclasses.replace(options, links=tuple(built))
     except ConfigError as err:
         raise ConfigError(f"{where}: {err}") from None
 

@@ -25,7 +25,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from agent.scenario import Scenario, load_scenario, scenario_dir
+from agent.scenario import LinkOptions, Scenario, load_scenario, scenario_dir
 from gcs.sim import simulate
 from tests.support.labswarm import LAB_CASES, Impairment, LabSwarm, Topology, bus_delay_s
 from tests.support.netlab import NetLab, lab_unavailable_reason
@@ -33,21 +33,24 @@ from tests.support.netlab import NetLab, lab_unavailable_reason
 
 def twin_scenario(scenario: Scenario, impairment: Impairment, topology: Topology) -> Scenario:
     """The scenario as the in-process simulator flies the lab's case: the live run's vehicle
-    (the built-in SITL's loop) and the same impairment on its bus."""
+    (the built-in SITL's loop), clocks booted apart (one sitl-fleet per host) and the same
+    impairment on every vehicle's link (a message between two vehicles crosses both links'
+    loss rules, so the shares compound; its delay is the relay's, twice through the router)."""
+    hops = 2 if topology == "router" else 1
+    links = LinkOptions(
+        ids=tuple(range(1, scenario.swarm.n + 1)),
+        loss_probability=impairment.loss,
+        bandwidth_bps=impairment.rate_kbit * 1000.0 if impairment.rate_kbit else None,
+    )
     sim = dataclasses.replace(
         scenario.sim,
         vehicle="sitl",
+        peer_clock="own",
         latency_s=scenario.sim.latency_s + bus_delay_s(impairment, topology),
-        loss_probability=impairment.loss,
+        jitter_s=hops * impairment.jitter_ms / 1000.0,
+        links=(links,),
     )
-    extra: dict[str, Any] = {}
-    fields = {f.name for f in dataclasses.fields(sim)}
-    if "jitter_s" in fields:
-        hops = 2 if topology == "router" else 1
-        extra["jitter_s"] = hops * impairment.jitter_ms / 1000.0
-    if "bandwidth_bps" in fields and impairment.rate_kbit is not None:
-        extra["bandwidth_bps"] = impairment.rate_kbit * 1000.0
-    return dataclasses.replace(scenario, sim=dataclasses.replace(sim, **extra))
+    return dataclasses.replace(scenario, sim=sim)
 
 
 def _fmt(value: Any, spec: str = ".1f") -> str:

@@ -2,7 +2,7 @@
 
     python -m benchmarks.bench_scenarios [--seeds 10] [--jobs 2] [--out runs/bench]
                                          [--sitl-vehicle DELAY [--compensate-delay]]
-                                         [--scenario NAME ...]
+                                         [--scenario NAME ...] [--sim KEY=VALUE ...]
 
 Bars: 0 UAV and 0 obstacle collisions, every run arrives, d_mean_final_m within 10 % of d_bar,
 and s2_n10 at least 20 times faster than real time (measured on a run of its own, since
@@ -10,20 +10,26 @@ parallel runs share the cores). Writes the per-run summaries to OUT/scenarios.js
 With --sitl-vehicle every run flies the built-in SITL's ArduCopter (stock parameters) instead of
 the ideal vehicle, the agents' MPC modelling its velocity loop from those parameters as the agent
 does on board, each setpoint acting DELAY s late (a live run's conditions); with
---compensate-delay the guidance also knows DELAY and predicts ahead over it.
+--compensate-delay the guidance also knows DELAY and predicts ahead over it. `--sim KEY=VALUE`
+(repeatable) sets a `[sim]` field of every scenario, the value read as TOML, e.g. `--sim
+loss_probability=0.3 --sim latency_s=1.0` for impaired links (the speed run stays clean).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import tomllib
+import typing
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from agent.scenario import load_scenario, on_sitl_vehicle, shipped_scenarios
+from agent.guidance.params import ConfigError, coerce_value
+from agent.scenario import Scenario, SimOptions, load_scenario, on_sitl_vehicle, shipped_scenarios
 from gcs.sim import simulate
-from gcs.summary import aggregate_smoothness
+from gcs.summary import RunSummary, aggregate_smoothness
 
 SMOOTHNESS_COLUMNS = (
     ("u_psi_sign_changes_per_min", "psi sc/min", "{:10.1f}"),
@@ -41,12 +47,37 @@ SMOOTHNESS_COLUMNS = (
 """(smoothness key, column head, format) of the smoothness table: medians over the seeds."""
 
 
-def fly(job: tuple[Path, int, float | None, bool]) -> dict[str, Any]:
-    path, seed, sitl_vehicle, compensate = job
-    scenario = load_scenario(path)
+def sim_overrides(assignments: list[str]) -> dict[str, Any]:
+    """`--sim key=value` pairs as `SimOptions` fields, each value read as TOML and checked."""
+    hints = typing.get_type_hints(SimOptions)
+    overrides: dict[str, Any] = {}
+    for assignment in assignments:
+        key, sep, text = assignment.partition("=")
+        key = key.strip()
+        if not sep or key not in hints or key == "links":
+            raise ConfigError(f"--sim expects KEY=VALUE with KEY a [sim] field, got {assignment!r}")
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"--sim {key}: not a TOML value: {text!r} ({err})") from None
+        overrides[key] = coerce_value(hints[key], value, f"--sim {key}")
+    return overrides
+
+
+def with_sim(scenario: Scenario, overrides: dict[str, Any]) -> Scenario:
+    try:
+        sim = dataclasses.replace(scenario.sim, **overrides)
+    except ConfigError as err:
+        raise ConfigError(f"--sim: {err}") from None
+    return dataclasses.replace(scenario, sim=sim)
+
+
+def fly(job: tuple[Path, int, float | None, bool, dict[str, Any]]) -> dict[str, Any]:
+    path, seed, sitl_vehicle, compensate, sim = job
+    scenario = with_sim(load_scenario(path), sim)
     if sitl_vehicle is not None:
         scenario = on_sitl_vehicle(scenario, sitl_vehicle, compensate_delay=compensate)
-    return simulate(scenario, seed).summary
+    return dict(simulate(scenario, seed).summary)
 
 
 def main() -> None:
@@ -60,11 +91,23 @@ def main() -> None:
         help="with --sitl-vehicle: the guidance predicts ahead over DELAY (actuation_delay_s)",
     )  # fmt: skip
     parser.add_argument("--scenario", action="append", help="only these (names); default all")
+    parser.add_argument(
+        "--sim", action="append", default=[], metavar="KEY=VALUE",
+        help="set a [sim] field of every scenario, e.g. --sim latency_s=1.0 (repeatable)",
+    )  # fmt: skip
     args = parser.parse_args()
+    try:
+        sim = sim_overrides(args.sim)
+        for path in shipped_scenarios():
+            with_sim(load_scenario(path), sim)  # refuse a bad value before flying anything
+    except ConfigError as err:
+        parser.error(str(err))
     sitl = args.sitl_vehicle
     paths = [p for p in shipped_scenarios() if not args.scenario or p.stem in args.scenario]
     jobs = [
-        (path, seed, sitl, args.compensate_delay) for path in paths for seed in range(args.seeds)
+        (path, seed, sitl, args.compensate_delay, sim)
+        for path in paths
+        for seed in range(args.seeds)
     ]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         runs = list(pool.map(fly, jobs))
@@ -106,7 +149,8 @@ def main() -> None:
     print(f"{'scenario':8s} " + " ".join(f"{h:>{w}s}" for (_, h, _), w in
                                         zip(SMOOTHNESS_COLUMNS, widths, strict=True)))  # fmt: skip
     for path in paths:
-        medians = aggregate_smoothness([r for r in runs if r["scenario"] == path.stem])
+        summaries = [typing.cast(RunSummary, r) for r in runs if r["scenario"] == path.stem]
+        medians = aggregate_smoothness(summaries)
         cells = []
         for (key, _, fmt), width in zip(SMOOTHNESS_COLUMNS, widths, strict=True):
             value = medians[key]["median"]

@@ -184,6 +184,8 @@ class SwarmLauncher:
             args += ["--mission", str(self.mission_path)]
         if k in self.key_files:
             args += ["--signing-key", str(self.key_files[k])]
+        if not self.attach:  # one sitl-fleet process: every vehicle's clock counts from one boot
+            args += ["--peer-clock", "shared"]
         for j in range(self.n + 1):
             if j != k:
                 args += ["--zenoh-connect", self.endpoint(j)]

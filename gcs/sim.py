@@ -3,10 +3,14 @@ the sockets left out, measured and optionally recorded.
 
 Each agent is what the agent process runs: its `Guidance` (the guidance tick, the setpoint
 shaping, the failure fallback) deciding from its own `PeerTable`, which a simulated bus fills
-with the others' states as the Zenoh bus would (after a latency, within a communication range,
-with random loss, all per scenario; by default every state reaches everyone at once). A peer
-not heard from is extrapolated along its last velocity, flagged stale after `PEER_STALE_S` and
-forgotten after `PEER_DROP_S`, exactly as on board. The fleet is a `sitl.plant.FleetPlant`: the
+with the others' states as the network lab's links would carry them (`LinkModel`, from the
+scenario's `[sim]`: a communication range, loss, delay with jitter kept in order per link, and
+a bandwidth cap per vehicle link dropping the excess; by default every state reaches everyone
+at once). The agent's own peer table then ages each state from when it was measured (on the
+simulator's one clock; with `peer_clock = "own"` on each vehicle's, as an agent does whose
+peers' clocks are not its own), extrapolates it along its last velocity, grows it into the
+threat it poses, flags it stale after `PEER_STALE_S` of silence and lost after `PEER_DROP_S`.
+The fleet is a `sitl.plant.FleetPlant`: the
 paper's ideal vehicle (eq. 1 with the inputs applied exactly), or with `[sim] vehicle = "sitl"`
 the built-in SITL's closed loop following each agent's velocity setpoints after an actuation
 delay, as the vehicles of a live run do.
@@ -15,24 +19,25 @@ delay, as the vehicles of a live run do.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from collections import deque
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.bus.wire import StateMessage
+from agent.bus.wire import StateMessage, encode_state
 from agent.decision import Decision, Guidance
 from agent.guidance.qp import SolveStatus
 from agent.guidance.saa import Topology, d_mean, swarm_topology
 from agent.guidance.tick import Mission
 from agent.mission import MissionSpec
 from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerTable
-from agent.scenario import Scenario, initial_states
+from agent.scenario import Scenario, SimOptions, initial_states
 from agent.vehicle import ARDUCOPTER_PARAMS, HEADING, SPEED, response_from_params, tuned_for
 from gcs.metrics import CommandLimits, RunMetrics
 from gcs.record.schema import SAFETY_OVERRIDE_EVENT
@@ -64,6 +69,11 @@ class DiagSink(Protocol):
     def log_diag(self, time_s: float, agent_id: int, values: Mapping[str, float]) -> None: ...
 
 
+BOOT_STREAM = 0xB007
+"""Second seed word of the generator drawing the vehicles' boot times (peer_clock "own")."""
+MAX_BOOT_S = 60.0
+"""With peer_clock "own", each vehicle booted up to this long before the run."""
+
 BLOCKED_HOLD_S = 10.0
 """A run in which a vehicle found itself blocked goes on this long (the vehicles braking to a
 hold), then ends."""
@@ -90,34 +100,190 @@ class Measured:
     heading: float
 
 
-@dataclass
-class SimBus:
-    """The bus between the simulated agents: every agent's state, broadcast each tick, reaches
-    the others `delay_ticks` later if they are within `comm_range_m` and the message is not
-    lost (independently per receiver, with `loss_probability`)."""
+FRAMING_BYTES = 76
+"""Bytes a state message takes on a vehicle's link besides its payload, as the lab's tbf counts
+a frame (from its Ethernet header on): Ethernet 14, IPv4 20, TCP 32 (20 and the timestamps
+option Linux sends), Zenoh about 10 (the stream's 2-byte length, the frame header with its
+sequence number, the push with a declared publisher's key id, the put). TCP's acknowledgements
+ride on the peer's own states, which cross the same connection at the same rate."""
 
-    n: int
+_TICK_EPS = 1e-9
+"""Arrival times within this share of a tick of a tick boundary arrive on it (float noise)."""
+
+
+def state_wire_bytes() -> int:
+    """Bytes one state message takes on a vehicle's link: the bus's own encoding of a
+    representative state (measured now, whatever the wire schema is) plus FRAMING_BYTES."""
+    sample = _state_message(
+        250, 123_456, 1_234_567, Measured(-512.34, 987.65, -4.32, 2.1, 4.81, -2.68)
+    )
+    return len(encode_state(sample)) + FRAMING_BYTES
+
+
+@dataclass(frozen=True)
+class LinkModel:
+    """Every path's impairment, resolved from the scenario's `[sim]` and `[[sim.links]]`:
+    (receiver, sender) matrices, one bandwidth per vehicle link."""
+
     comm_range_m: float
-    delay_ticks: int
-    loss_probability: float
-    rng: np.random.Generator
+    loss: FloatArray
+    """(n, n) probability a message from the column's vehicle to the row's is lost."""
+    latency_s: FloatArray
+    """(n, n) its one-way delay."""
+    jitter_s: FloatArray
+    """(n, n) the spread of that delay, +- uniform."""
+    bandwidth_bps: FloatArray
+    """(n,) each vehicle link's cap, each way, bits per second (inf: none)."""
 
-    def __post_init__(self) -> None:
-        self._sent: deque[list[StateMessage]] = deque(maxlen=self.delay_ticks + 1)
+    @classmethod
+    def uniform(
+        cls, n: int, comm_range_m: float = math.inf, latency_s: float = 0.0,
+        loss_probability: float = 0.0, jitter_s: float = 0.0, bandwidth_bps: float = math.inf,
+    ) -> LinkModel:  # fmt: skip
+        sim = SimOptions(
+            comm_range_m=comm_range_m, latency_s=latency_s, loss_probability=loss_probability,
+            jitter_s=jitter_s, bandwidth_bps=bandwidth_bps,
+        )  # fmt: skip
+        return cls.from_options(sim, n)
 
-    def deliver(self, broadcast: list[StateMessage]) -> Iterator[tuple[int, StateMessage]]:
-        """Send this tick's states; (receiver row, state) of what arrives now."""
-        self._sent.append(broadcast)
-        if len(self._sent) <= self.delay_ticks:
-            return
-        sent = self._sent[0]
-        xy = np.array([(m.x, m.y) for m in sent])
-        received = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=2) <= self.comm_range_m
-        if self.loss_probability > 0.0:
-            received &= self.rng.random((self.n, self.n)) >= self.loss_probability
-        np.fill_diagonal(received, False)
-        for receiver, sender in zip(*np.nonzero(received), strict=True):
-            yield int(receiver), sent[sender]
+    @classmethod
+    def from_options(cls, sim: SimOptions, n: int) -> LinkModel:
+        """A path takes [sim]'s values unless one of its ends is listed in [[sim.links]]: then
+        the listed ends' (loss compounding over both links, the larger latency and jitter)."""
+        loss, latency, jitter = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
+        bandwidth = np.full(n, sim.bandwidth_bps)
+        for link in sim.links:
+            rows = np.asarray(link.ids, dtype=np.int64) - 1
+            settings = (
+                (loss, link.loss_probability), (latency, link.latency_s),
+                (jitter, link.jitter_s), (bandwidth, link.bandwidth_bps),
+            )  # fmt: skip
+            for column, value in settings:
+                if value is not None:
+                    column[rows] = value
+
+        def path(
+            ends: FloatArray, default: float, combine: Callable[..., FloatArray]
+        ) -> FloatArray:
+            unset = np.isnan(ends)
+            both = combine(ends[:, None], ends[None, :])
+            return np.where(unset[:, None] & unset[None, :], default, both)
+
+        def compound(a: FloatArray, b: FloatArray) -> FloatArray:
+            return 1.0 - (1.0 - np.nan_to_num(a)) * (1.0 - np.nan_to_num(b))
+
+        return cls(
+            sim.comm_range_m,
+            path(loss, sim.loss_probability, compound),
+            path(latency, sim.latency_s, np.fmax),
+            path(jitter, sim.jitter_s, np.fmax),
+            bandwidth,
+        )
+
+
+class _Buckets:
+    """One token bucket per vehicle link direction: each tick adds the cap's worth of bytes,
+    holding at most a tick's worth and one message (so a cap below one message a tick still
+    passes one now and then, and a fraction left over is not lost)."""
+
+    def __init__(self, bandwidth_bps: FloatArray, dt: float, message_bytes: int) -> None:
+        self.per_tick = bandwidth_bps / 8.0 * dt
+        self.depth = self.per_tick + message_bytes
+        self.tokens = self.depth.copy()
+        self.message_bytes = message_bytes
+        self.capped = bool(np.isfinite(bandwidth_bps).any())
+
+    def refill(self) -> None:
+        if self.capped:
+            self.tokens = np.minimum(self.tokens + self.per_tick, self.depth)
+
+    def admit(self, link: int, count: int, rng: np.random.Generator) -> NDArray[np.bool_]:
+        """Which of `count` messages on `link` this tick fit its budget (a random choice of
+        them, when not all do)."""
+        keep = np.ones(count, dtype=np.bool_)
+        if not self.capped or not math.isfinite(self.per_tick[link]):
+            return keep
+        fit = min(count, int(self.tokens[link] // self.message_bytes))
+        if fit < count:
+            keep[:] = False
+            keep[rng.choice(count, size=fit, replace=False)] = True
+        self.tokens[link] -= fit * self.message_bytes
+        return keep
+
+
+class SimBus:
+    """The bus between the simulated agents, called once a tick with every agent's state.
+
+    A state reaches another agent within `comm_range_m` (positions when sent) unless its
+    sender's link is over its cap this tick, it is lost on the path, or its receiver's link
+    is over its cap when it arrives. It arrives `latency + uniform(-jitter, +jitter)` after it
+    was sent (at least 0), but never before the one sent before it on the same link (TCP
+    keeps a stream in order), and is delivered at the first tick at or after that time.
+    Deterministic for the generator given: the losses are drawn from it exactly as before
+    jitter and caps existed (so older runs keep their results); the jitter and the caps'
+    choices from streams spawned from it."""
+
+    def __init__(
+        self, links: LinkModel, dt: float, rng: np.random.Generator, message_bytes: int
+    ) -> None:
+        self.links, self.dt, self.rng = links, dt, rng
+        n = links.loss.shape[0]
+        self.n = n
+        self._jitter_rng, self._cap_rng = rng.spawn(2)
+        self._lossy = bool((links.loss > 0.0).any())
+        self._jittery = bool((links.jitter_s > 0.0).any())
+        self._up = _Buckets(links.bandwidth_bps, dt, message_bytes)
+        self._down = _Buckets(links.bandwidth_bps, dt, message_bytes)
+        self._last_arrival = np.full((n, n), -math.inf)
+        self._pending: dict[int, list[tuple[int, int, int, StateMessage]]] = {}
+        self._tick = 0
+        self.sent = self.lost = self.capped = 0
+        """Messages put on the links, lost on a path, dropped by a cap (over the run)."""
+
+    def deliver(self, broadcast: list[StateMessage]) -> list[tuple[int, StateMessage]]:
+        """Send this tick's states; (receiver row, state) of what arrives now, by receiver,
+        then sender, then age."""
+        tick, n, links = self._tick, self.n, self.links
+        self._tick += 1
+        now = tick * self.dt
+        xy = np.array([(m.x, m.y) for m in broadcast])
+        heard = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=2) <= links.comm_range_m
+        np.fill_diagonal(heard, False)
+        kept = np.ones((n, n), dtype=np.bool_)
+        if self._lossy:
+            kept = self.rng.random((n, n)) >= links.loss
+        self._up.refill()
+        self._down.refill()
+        if self._up.capped:
+            for sender in range(n):
+                receivers = np.flatnonzero(heard[:, sender])
+                fits = self._up.admit(sender, receivers.size, self._cap_rng)
+                self.capped += int((~fits).sum())
+                heard[receivers[~fits], sender] = False
+        self.sent += int(heard.sum())
+        self.lost += int((heard & ~kept).sum())
+        heard &= kept
+        delay = links.latency_s
+        if self._jittery:
+            spread = self._jitter_rng.uniform(-1.0, 1.0, (n, n))
+            delay = np.maximum(delay + links.jitter_s * spread, 0.0)
+        arrival = np.maximum(now + delay, self._last_arrival)
+        self._last_arrival = np.where(heard, arrival, self._last_arrival)
+        for receiver, sender in zip(*np.nonzero(heard), strict=True):
+            wait = math.ceil((arrival[receiver, sender] - now) / self.dt - _TICK_EPS)
+            self._pending.setdefault(tick + max(wait, 0), []).append(
+                (int(receiver), int(sender), tick, broadcast[sender])
+            )
+        arriving = sorted(self._pending.pop(tick, []), key=lambda a: a[:3])
+        if self._down.capped and arriving:
+            admitted = []
+            for receiver, group in itertools.groupby(arriving, key=lambda a: a[0]):
+                mine = list(group)
+                fits = self._down.admit(receiver, len(mine), self._cap_rng)
+                self.capped += int((~fits).sum())
+                admitted += [a for a, fit in zip(mine, fits, strict=True) if fit]
+            arriving = admitted
+        return [(receiver, state) for receiver, _, _, state in arriving]
 
 
 @dataclass(frozen=True)
@@ -154,7 +320,15 @@ def simulate(
     # when it is reported).
     obstacles = scenario.obstacles_at(0.0)
     reported = deque(scenario.obstacle_changes_s)
-    peers = [PeerTable(i + 1, PEER_STALE_S, PEER_DROP_S) for i in range(n)]
+    peers = [
+        PeerTable(i + 1, PEER_STALE_S, PEER_DROP_S, clock=scenario.sim.peer_clock) for i in range(n)
+    ]
+    # Every vehicle's clock booted at its own time before the run, for the agents to find out.
+    boot_s = (
+        np.random.default_rng((seed, BOOT_STREAM)).uniform(0.0, MAX_BOOT_S, n)
+        if scenario.sim.peer_clock == "own"
+        else None
+    )
     physics_dt = dt / max(1, round(dt / PHYSICS_SUBSTEP_S))
     plant: FleetPlant
     if scenario.sim.vehicle == "sitl":
@@ -171,10 +345,7 @@ def simulate(
     else:
         plant = IdealFleet(initial_states(scenario, seed), limits, physics_dt)
     agents = [Guidance(i + 1, spec) for i in range(n)]
-    bus = SimBus(
-        n, scenario.sim.comm_range_m, round(scenario.sim.latency_s / dt),
-        scenario.sim.loss_probability, rng,
-    )  # fmt: skip
+    bus = SimBus(LinkModel.from_options(scenario.sim, n), dt, rng, state_wire_bytes())
     metrics = RunMetrics(aircraft_radius=params.aircraft_radius_m)
     if sink is not None:
         sink.log_mission(mission_geometry(scenario))
@@ -208,7 +379,7 @@ def simulate(
                 event_sink.log_event(
                     now, f"obstacle map updated: {known.obstacles.shape[0]} obstacles"
                 )
-        for receiver, state in bus.deliver(_broadcast(tick, now, measured)):
+        for receiver, state in bus.deliver(_broadcast(tick, now, measured, boot_s)):
             peers[receiver].update(state, now)
         decisions: list[Decision] = []
         for i in range(n):
@@ -297,11 +468,17 @@ def _measured(state: FloatArray, velocity: FloatArray) -> Measured:
     )  # fmt: skip
 
 
-def _broadcast(tick: int, now: float, measured: list[Measured]) -> list[StateMessage]:
+def _broadcast(
+    tick: int, now: float, measured: list[Measured], boot_s: FloatArray | None = None
+) -> list[StateMessage]:
     """Every agent's state message of this tick (the simulated vehicles have no geodetic
-    position: only the mission-frame fields are read by the peers)."""
-    boot_ms = round(1e3 * now)
-    return [_state_message(i + 1, tick + 1, boot_ms, m) for i, m in enumerate(measured)]
+    position: only the mission-frame fields are read by the peers), stamped with the
+    simulator's clock, or each vehicle's own one booted `boot_s` before the run."""
+    boot = np.zeros(len(measured)) if boot_s is None else boot_s
+    return [
+        _state_message(i + 1, tick + 1, round(1e3 * (now + boot[i])), m)
+        for i, m in enumerate(measured)
+    ]
 
 
 def _state_message(agent_id: int, seq: int, boot_ms: int, m: Measured) -> StateMessage:

@@ -576,3 +576,32 @@ def test_zero_minimum_speed_at_rest_is_solved(solver: str) -> None:
     reference = reference_trajectory(np.zeros(2), GuidanceDemand(0.5, 5.0), params)
     solution = mpc.solve(np.zeros(2), 0.0, 0.0, reference, 0.5, [])
     assert np.all(np.isfinite(solution.accel))
+
+
+def test_an_uncertainty_band_gives_way_before_an_obstacle() -> None:
+    """A peer whose state is 2 s old (grown 10 m) comes head-on north of the vehicle's path, an
+    obstacle lies south of it: where they pass, the peer's grown circle and the obstacle's leave
+    no room. The MPC gives up the band (the peer may be nearer, it may not) and keeps every hard
+    constraint; priced as a body (the band counted as radius) it must give one up (here it
+    brakes below the minimum speed)."""
+    params = GuidanceParams()
+    position, speed, heading = np.zeros(2), 5.0, 0.0
+    obstacle = np.array([[10.0, -28.0, 20.0]])  # its margin 1 m south of the path at x = 10
+    peer, peer_velocity = np.array([[20.0, 18.0]]), np.array([[-5.0, 0.0]])  # meets at x = 10
+    threats = threat_set(position, peer, peer_velocity, obstacle, params, np.array([2.0]))
+    aircraft = next(t for t in threats if t.index == 0 and t.band > 0.0)
+    assert aircraft.band == pytest.approx(10.0)  # 22 m: it wants the vehicle 4 m south there
+    reference = reference_trajectory(position, GuidanceDemand(0.0, 5.0), params)
+
+    def obstacle_violation(solution: MpcSolution) -> float:
+        distance = np.linalg.norm(solution.predicted_positions[1:] - obstacle[0, :2], axis=1)
+        return float(np.max(params.inflated_aircraft_radius_m + obstacle[0, 2] - distance))
+
+    banded = TrackingMpc(params).solve(position, speed, heading, reference, 0.0, threats)
+    assert banded.status is not SolveStatus.FAILED
+    assert banded.max_collision_slack < 1e-2 and not banded.slack_used
+    assert banded.max_band_slack > 1.0
+    assert obstacle_violation(banded) < 0.05
+    hard = [replace(t, band=0.0) for t in threats]  # the grown radius priced as a body
+    priced = TrackingMpc(params).solve(position, speed, heading, reference, 0.0, hard)
+    assert priced.slack_used and priced.max_band_slack == 0.0

@@ -196,6 +196,21 @@ BAD: list[tuple[str, tuple[str, str] | str, str]] = [
     ("negative latency", "[sim]\nlatency_s = -0.1\n", "latency_s"),
     ("zero comm range", "[sim]\ncomm_range_m = 0.0\n", "comm_range_m"),
     ("nan comm range", "[sim]\ncomm_range_m = nan\n", "comm_range_m"),
+    ("negative jitter", "[sim]\njitter_s = -0.1\n", "jitter_s"),
+    ("zero bandwidth", "[sim]\nbandwidth_bps = 0.0\n", "bandwidth_bps"),
+    ("peer clock", "[sim]\npeer_clock = 'gps'\n", "peer_clock"),
+    ("links not tables", "[sim]\nlinks = [1, 2]\n", "links"),
+    ("link without ids", "[[sim.links]]\nloss_probability = 0.3\n", "ids"),
+    ("link sets nothing", "[[sim.links]]\nids = [1]\n", "ids"),
+    ("link unknown key", "[[sim.links]]\nids = [1]\nloss = 0.3\n", "loss"),
+    ("link loss", "[[sim.links]]\nids = [1]\nloss_probability = 1.3\n", "loss_probability"),
+    ("link bandwidth", "[[sim.links]]\nids = [2]\nbandwidth_bps = -5.0\n", "bandwidth_bps"),
+    ("link id zero", "[[sim.links]]\nids = [0]\nlatency_s = 0.3\n", "ids"),
+    ("link id beyond n", "[[sim.links]]\nids = [2, 4]\nlatency_s = 0.3\n", "ids"),
+    ("link id twice", "[[sim.links]]\nids = [2, 2]\nlatency_s = 0.3\n", "ids"),
+    ("link ids in two tables",
+     "[[sim.links]]\nids = [2]\nlatency_s = 0.3\n[[sim.links]]\nids = [3, 2]\njitter_s = 0.1\n",
+     "links"),
     ("latitude", "[geo]\norigin = [95.0, 14.0, 0.0]\n", "origin"),
     ("param range", "[params]\nspeed_min_mps = 6.0\n", "cruise_speed_mps"),
     # VehicleLimits words its own message; the key is named without quotes.
@@ -229,6 +244,22 @@ def test_bad_input_is_refused_naming_file_and_key(
     assert path.name in str(err.value)
     needle = key if " " in key else f"'{key}'"
     assert needle in str(err.value)
+
+
+def test_sim_links_load(tmp_path: Path) -> None:
+    text = BASE + (
+        "[sim]\nlatency_s = 0.2\njitter_s = 0.05\nloss_probability = 0.1\nbandwidth_bps = inf\n"
+        'peer_clock = "own"\n'
+        "[[sim.links]]\nids = [2, 3]\nloss_probability = 0.3\nbandwidth_bps = 250e3\n"
+        "[[sim.links]]\nids = [1]\nlatency_s = 1\n"
+    )
+    sim = load_scenario(write(tmp_path, text)).sim
+    assert (sim.latency_s, sim.jitter_s, sim.loss_probability) == (0.2, 0.05, 0.1)
+    assert sim.bandwidth_bps == math.inf and sim.peer_clock == "own"
+    assert [link.ids for link in sim.links] == [(2, 3), (1,)]
+    assert sim.links[0].loss_probability == 0.3 and sim.links[0].bandwidth_bps == 250e3
+    assert sim.links[0].latency_s is None and sim.links[1].latency_s == 1.0
+    assert load_scenario(write(tmp_path, BASE)).sim.links == ()
 
 
 def test_base_case_loads(tmp_path: Path) -> None:

@@ -21,6 +21,8 @@ from agent.guidance.threats import (
     lookahead_halfplanes,
     predict_aircraft,
     threat_set,
+    uncertainty_cap,
+    uncertainty_growth,
 )
 from tests.support.strategies import FloatArray, angles, planar, points, property_settings
 
@@ -315,3 +317,69 @@ def test_inflated_circle_prevents_contact() -> None:
     by_kind = {t.kind: t for t in threats}
     assert by_kind[ThreatKind.AIRCRAFT].radius > 2 * PARAMS.aircraft_radius_m
     assert by_kind[ThreatKind.OBSTACLE].radius > 15.0 + PARAMS.aircraft_radius_m
+
+
+# ---------------------------------------------------------------- age-grown threats
+
+
+def test_uncertainty_growth_is_zero_when_fresh_quadratic_then_capped() -> None:
+    a = PARAMS.accel_normal_max_mps2
+    cap = uncertainty_cap(PARAMS)
+    assert cap == pytest.approx(
+        PARAMS.desired_distance_m - 2 * PARAMS.aircraft_radius_m - PARAMS.safety_distance_m
+    )
+    ages = np.array([0.0, 0.2, 1.0, 1.4, 10.0, -1.0])
+    np.testing.assert_allclose(
+        uncertainty_growth(ages, PARAMS), [0.0, 0.1 * 0.2 * a, 0.5 * a, 0.98 * a, cap, 0.0]
+    )
+
+
+@PROPERTY
+@given(ages=st.lists(st.floats(0.0, 60.0), min_size=2, max_size=2))
+def test_uncertainty_growth_never_shrinks_with_age(ages: list[float]) -> None:
+    young, old = sorted(ages)
+    grown = uncertainty_growth(np.array([young, old]), PARAMS)
+    assert 0.0 <= grown[0] <= grown[1] <= uncertainty_cap(PARAMS)
+
+
+def test_an_old_state_grows_the_aircraft_circle_and_brings_it_nearer() -> None:
+    own = np.zeros(2)
+    other = np.array([[2 * PARAMS.aircraft_radius_m + PARAMS.safety_distance_m + 2.0, 0.0]])
+    still = np.zeros((1, 2))
+    base = 2.0 * PARAMS.aircraft_radius_m + PARAMS.threat_margin_m
+    assert threat_set(own, other, still, np.zeros((0, 3)), PARAMS, np.array([0.0])) == []
+    # 1 s old: it may be 2.5 m nearer, so it is a threat, with a circle grown as much.
+    (threat,) = threat_set(own, other, still, np.zeros((0, 3)), PARAMS, np.array([1.0]))
+    growth = 0.5 * PARAMS.accel_normal_max_mps2
+    assert threat.radius == pytest.approx(base + growth)
+    assert threat.clearance == pytest.approx(PARAMS.safety_distance_m + 2.0 - growth)
+
+
+@PROPERTY
+@given(age=st.floats(0.0, 100.0), bearing=angle)
+def test_uncertainty_alone_never_makes_a_neighbour_at_the_mesh_spacing_a_threat(
+    age: float, bearing: float
+) -> None:
+    d_bar = PARAMS.desired_distance_m + 1e-6
+    other = d_bar * np.array([[math.cos(bearing), math.sin(bearing)]])
+    threats = threat_set(
+        np.zeros(2), other, np.zeros((1, 2)), np.zeros((0, 3)), PARAMS, np.array([age])
+    )
+    assert threats == []
+
+
+def test_a_lost_peer_is_a_static_grown_threat_after_the_others() -> None:
+    own = np.zeros(2)
+    others = np.array([[20.0, 0.0]])
+    moving = np.array([[0.0, 5.0]])
+    lost = np.array([[0.0, 30.0, 8.0]])  # silent, its last state 8 s old
+    threats = threat_set(own, others, moving, np.zeros((0, 3)), PARAMS, np.array([0.0]), lost)
+    by_index = {t.index: t for t in threats}
+    assert set(by_index) == {0, 1} and all(t.kind is ThreatKind.AIRCRAFT for t in threats)
+    np.testing.assert_allclose(by_index[1].centres, np.tile([0.0, 30.0], (N_P + 1, 1)))
+    cap = uncertainty_cap(PARAMS)
+    assert by_index[1].radius == pytest.approx(
+        2 * PARAMS.aircraft_radius_m + PARAMS.threat_margin_m + cap
+    )
+    assert by_index[1].clearance == pytest.approx(30.0 - 2 * PARAMS.aircraft_radius_m - cap)
+    assert threats[0].index == 1  # nearest first: the grown one is the nearer

@@ -1,7 +1,8 @@
 """Trajectory tracking MPC with collision avoidance (section 5): eqs. 13, 15 and 16-29 as one QP,
 set up once per agent and then updated and warm-started every tick.
 
-Decision vector z = [a_x(0..n_c-1), a_y(0..n_c-1), s_speed(1..n_p), s_r1(1..K), s_r2(1..K)]:
+Decision vector z = [a_x(0..n_c-1), a_y(0..n_c-1), s_speed(1..n_p), s_r1(1..K), s_r2(1..K),
+s_band(1..K)]:
 the accelerations of the n_c control moves (the last one held to the end of the horizon) and
 non-negative slacks, priced linearly (exact penalty) and quadratically, so the QP always has a
 solution:
@@ -9,7 +10,13 @@ solution:
 - s_r1:    one per threat, on its collision lines r1 (steps 2..n_p: the position at step 1 does
            not depend on the input, so a row there could only be violated, and would relax the
            others for free);
-- s_r2:    one per threat, on its look-ahead lines r2 (cheaper: they only turn the vehicle early).
+- s_r2:    one per threat, on its look-ahead lines r2 (cheaper: they only turn the vehicle early);
+- s_band:  one per threat, on its collision lines r1 too, bounded by the threat's uncertainty band
+           (the growth of an aircraft whose state is old, `Threat.band`) and priced at
+           BAND_SLACK_SHARE of a collision slack: the MPC keeps the extra room from a peer it
+           has not heard from lately while it is cheap, and gives it up before it would give up
+           any clearance of a body (an obstacle's, or the peer's own circle). 0 for a fresh
+           state: the paper's constraint.
 
 Speed limits (eq. 16): the max-speed circle is replaced by its inscribed n_v-gon (eq. 17, convex).
 The min-speed annulus is non-convex; the convex stand-in keeps each predicted velocity beyond the
@@ -36,6 +43,12 @@ from agent.guidance.threats import Threat, collision_halfplanes, lookahead_halfp
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
+BAND_SLACK_SHARE = 0.1
+"""Price of a metre of an uncertainty band given up, as a share of collision_slack_weight: still
+far above what tracking the reference gains from it, ten times below an obstacle's metre (at the
+full price, a grown peer's band crowded vehicles into obstacles' margins: s2_n10 at 30 % loss
+and 1 s latency came within 0.2 m of an obstacle, 2.0 m on clean links)."""
+
 SLACK_ACTIVE_TOL = 1e-2
 """A slack above this (m or m/s) counts as a violated softened constraint."""
 
@@ -54,6 +67,8 @@ class MpcSolution:
     """Time the solver reports for update + solve (its own clock), milliseconds."""
     max_collision_slack: float
     max_lookahead_slack: float
+    max_band_slack: float
+    """Metres of uncertainty band given up (not counted as slack used: a preference)."""
     max_speed_slack: float
     active_threats: int
 
@@ -148,7 +163,8 @@ class TrackingMpc:
         self._col_speed = 2 * n_c
         self._col_r1 = self._col_speed + n_p
         self._col_r2 = self._col_r1 + k
-        self._col_delta = self._col_r2 + k
+        self._col_band = self._col_r2 + k
+        self._col_delta = self._col_band + k
         self._n_var = self._col_delta + (n_p * n_f if self._exact_min_speed else 0)
         # Row offsets.
         self._row_accel = 0
@@ -179,6 +195,7 @@ class TrackingMpc:
         self._var_lower[: 2 * n_c] = -np.inf
         self._var_upper = np.full(self._n_var, np.inf)
         self._var_upper[self._col_delta :] = 1.0
+        self._var_upper[self._col_band : self._col_delta] = 0.0  # no band unless a threat has one
         self._previous_z: FloatArray | None = None
 
     # ----- fixed parts -----
@@ -228,7 +245,10 @@ class TrackingMpc:
             a[sums, self._col_delta + np.arange(n_p * n_f)] = 1.0
         else:
             a[self._row_vmin + np.arange(n_p), self._col_speed + np.arange(n_p)] = 1.0
-        for kind_row, kind_col in ((self._row_r1, self._col_r1), (self._row_r2, self._col_r2)):
+        for kind_row, kind_col in (
+            (self._row_r1, self._col_r1), (self._row_r2, self._col_r2),
+            (self._row_r1, self._col_band),
+        ):  # fmt: skip
             for k in range(self._k):
                 rows_k = np.arange(kind_row + k * (n_p - 1), kind_row + (k + 1) * (n_p - 1))
                 a[rows_k, kind_col + k] = -1.0
@@ -327,7 +347,8 @@ class TrackingMpc:
         )
         q[self._col_speed : self._col_r1] = p.speed_slack_weight
         q[self._col_r1 : self._col_r2] = p.collision_slack_weight
-        q[self._col_r2 : self._col_delta] = p.lookahead_slack_weight
+        q[self._col_r2 : self._col_band] = p.lookahead_slack_weight
+        q[self._col_band : self._col_delta] = BAND_SLACK_SHARE * p.collision_slack_weight
 
         lower = np.full(self._n_row, -np.inf)
         upper = np.full(self._n_row, np.inf)
@@ -359,6 +380,10 @@ class TrackingMpc:
         r2_normals = np.zeros((k_max, n_p - 1, 2))
         lookahead_point = reference[p.lookahead_step, :2]
         used = threats[:k_max]
+        var_upper = self._var_upper
+        if any(t.band > 0.0 for t in used):
+            var_upper = var_upper.copy()
+            var_upper[self._col_band : self._col_band + len(used)] = [t.band for t in used]
         for k, threat in enumerate(used):
             normal, bound = collision_halfplanes(position, threat)
             rows = slice(self._row_r1 + k * (n_p - 1), self._row_r1 + (k + 1) * (n_p - 1))
@@ -376,7 +401,7 @@ class TrackingMpc:
 
         constraints = self._assemble(heading, facets, r1_normals, r2_normals)
         result = self._backend.solve(
-            QpData(q, constraints, lower, upper, self._var_lower, self._var_upper)
+            QpData(q, constraints, lower, upper, self._var_lower, var_upper)
         )
         if result.status is SolveStatus.FAILED or result.z is None:
             self._backend.forget()
@@ -399,6 +424,9 @@ class TrackingMpc:
             ),
             max_lookahead_slack=float(
                 np.max(z[self._col_r2 : self._col_r2 + len(used)], initial=0.0)
+            ),
+            max_band_slack=float(
+                np.max(z[self._col_band : self._col_band + len(used)], initial=0.0)
             ),
             max_speed_slack=float(np.max(z[self._col_speed : self._col_r1], initial=0.0)),
             active_threats=len(used),
@@ -427,6 +455,7 @@ class TrackingMpc:
             solver_ms=result.solver_ms if result else 0.0,
             max_collision_slack=0.0,
             max_lookahead_slack=0.0,
+            max_band_slack=0.0,
             max_speed_slack=0.0,
             active_threats=0,
         )

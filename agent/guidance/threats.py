@@ -9,6 +9,12 @@ predicted position P, so its sign follows the geometry and can be tested:
   deviates least from the desired heading; its normal points towards the circle's side, so the
   admissible side is the one away from the threat whichever tangent was chosen (as printed,
   eq. 29 is right for phi'' only).
+
+Departure from the paper: a neighbour's state is a timed measurement, not the truth. The
+caller predicts it to now along its last velocity; what it may have done since it was measured
+is grown into its circle (`uncertainty_growth`) as a band the MPC keeps clear of while it can
+(`Threat.band`): the older the state, the more room. A peer gone silent stays a static threat,
+grown alike, until its table forgets it.
 """
 
 from __future__ import annotations
@@ -37,13 +43,18 @@ class Threat:
 
     kind: ThreatKind
     index: int
-    """Row of the obstacle, or of the aircraft among the others the caller passed."""
+    """Row of the obstacle, or of the aircraft among the others the caller passed (the lost
+    peers' rows after them)."""
     centres: FloatArray
     """(n_p + 1, 2) predicted centre at steps 0..n_p (constant for an obstacle)."""
     radius: float
-    """Inflated radius R = r_threat + r_own + margin the vehicle's centre must stay outside."""
+    """Inflated radius R = r_threat + r_own + margin the vehicle's centre must stay outside
+    (an aircraft's grown by the age of its state)."""
     clearance: float
-    """Current edge-to-edge distance |P - C| - r_threat - r_own (eq. 23)."""
+    """Current edge-to-edge distance |P - C| - r_threat - r_own (eq. 23), less the growth."""
+    band: float = 0.0
+    """Of the radius, the part that is uncertainty, not body (an aircraft's growth): the MPC
+    prices it below a body's (`agent.guidance.mpc.BAND_SLACK_SHARE`)."""
 
 
 def predict_aircraft(
@@ -54,16 +65,51 @@ def predict_aircraft(
     return positions[:, None, :] + k[None, :, None] * dt * velocities[:, None, :]
 
 
+def peer_accel_bound(params: GuidanceParams) -> float:
+    """The acceleration a peer is taken to stray from its straight track with, m/s^2: its
+    guidance's bound across its path (every vehicle flies the mission's limits). A vehicle of
+    the mesh holds its speed near the cruise and leaves its predicted track by turning: at 30 %
+    loss and 1 s latency (s2_n10, seed 1) 99 % of the prediction errors measured stayed within
+    this bound's a age^2 / 2 at every age, none beyond 1.6 times it. The hard worst case (along
+    and across at once, 11 m/s^2 by default) keeps more room than was ever needed: flown
+    with it (before the band was priced softer, `agent.guidance.mpc.BAND_SLACK_SHARE`) that
+    seed took 255 s instead of 218 s and came within 0.65 m of an obstacle instead of 2.0 m."""
+    return max(-params.accel_normal_min_mps2, params.accel_normal_max_mps2)
+
+
+def uncertainty_cap(params: GuidanceParams) -> float:
+    """The most a peer's circle is grown: d_bar - 2 r - d_safety (15 m by default), so that
+    uncertainty alone never makes a neighbour at the mesh's spacing a threat."""
+    return max(
+        params.desired_distance_m - 2.0 * params.aircraft_radius_m - params.safety_distance_m,
+        0.0,
+    )
+
+
+def uncertainty_growth(age_s: FloatArray, params: GuidanceParams) -> FloatArray:
+    """Metres a peer may be from where its state of `age_s` seconds ago predicts it (constant
+    velocity): with its acceleration bounded by a (`peer_accel_bound`) it strays at most
+    a age^2 / 2, capped (`uncertainty_cap`). A state from this tick has grown nothing."""
+    age = np.maximum(np.asarray(age_s, dtype=np.float64), 0.0)
+    grown = 0.5 * peer_accel_bound(params) * age * age
+    return np.asarray(np.minimum(grown, uncertainty_cap(params)))
+
+
 def threat_set(
     own_position: FloatArray,
     other_positions: FloatArray,
     other_velocities: FloatArray,
     obstacles: FloatArray,
     params: GuidanceParams,
+    other_ages: FloatArray | None = None,
+    lost: FloatArray | None = None,
 ) -> list[Threat]:
     """O_i of eq. 23, nearest first, at most params.max_threats long.
 
-    other_positions/velocities: (M, 2) of the other aircraft; obstacles: (K, 3) rows (x, y, r).
+    other_positions/velocities: (M, 2) of the other aircraft, predicted to now; obstacles:
+    (K, 3) rows (x, y, r). other_ages: (M,) seconds since each one's state was measured (None:
+    all fresh); lost: (G, 3) rows (x, y, age) of peers gone silent, static threats, indexed
+    M.. after the others. An aircraft's circle and clearance count its `uncertainty_growth`.
     """
     own_r = params.aircraft_radius_m
     n_p = params.horizon_steps
@@ -83,17 +129,27 @@ def threat_set(
                     float(clearance[k]),
                 )
             )
-    if other_positions.shape[0]:
-        clearance = np.linalg.norm(other_positions - own_position, axis=1) - 2.0 * own_r
+    m_others = other_positions.shape[0]
+    centres = other_positions
+    velocities = other_velocities
+    ages = np.zeros(m_others) if other_ages is None else np.asarray(other_ages, np.float64)
+    if lost is not None and lost.shape[0]:
+        # A lost peer is where it was last predicted, still: its autopilot holds it.
+        centres = np.vstack((centres, lost[:, :2]))
+        velocities = np.vstack((velocities, np.zeros((lost.shape[0], 2))))
+        ages = np.concatenate((ages, lost[:, 2]))
+    if centres.shape[0]:
+        growth = uncertainty_growth(ages, params)
+        clearance = np.linalg.norm(centres - own_position, axis=1) - 2.0 * own_r - growth
         close = np.flatnonzero(clearance <= params.safety_distance_m)
-        predicted = predict_aircraft(
-            other_positions[close], other_velocities[close], n_p, params.sample_period_s
-        )
-        radius = 2.0 * own_r + params.threat_margin_m
+        predicted = predict_aircraft(centres[close], velocities[close], n_p, params.sample_period_s)
+        base = 2.0 * own_r + params.threat_margin_m
         for row, m in enumerate(close):
-            threats.append(
-                Threat(ThreatKind.AIRCRAFT, int(m), predicted[row], radius, float(clearance[m]))
+            band = float(growth[m])
+            threat = Threat(
+                ThreatKind.AIRCRAFT, int(m), predicted[row], base + band, float(clearance[m]), band
             )
+            threats.append(threat)
     threats.sort(key=lambda t: t.clearance)
     return threats[: params.max_threats]
 

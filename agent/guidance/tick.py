@@ -62,6 +62,8 @@ def agent_tick(
     topology: Topology | None = None,
     setpoint_velocity: FloatArray | None = None,
     waypoint: FloatArray | None = None,
+    ages: FloatArray | None = None,
+    lost: FloatArray | None = None,
 ) -> TickResult:
     """Guidance of the vehicle at row `own_row` of what it knows.
 
@@ -71,7 +73,10 @@ def agent_tick(
     `setpoint_velocity`: the velocity setpoint the own vehicle is following, for an MPC that
     models its velocity lag. `waypoint`: where the field's target term points (the first
     corner of the way round a wall, `agent.guidance.route`, flown without heading inertia); None:
-    the target (the paper's target term).
+    the target (the paper's target term). `ages` (N,): seconds since each row's state was
+    measured (the own row's is not read; None: all fresh), grown into the aircraft threats;
+    `lost`: (G, 3) rows (x, y, age) of peers gone silent, static threats only (never
+    neighbours of the field).
     """
     params = mpc.params
     if topology is None:
@@ -104,7 +109,15 @@ def agent_tick(
     reference = reference_trajectory(own_position, demand, params)
 
     others = np.arange(positions.shape[0]) != own_row
-    threats = threat_set(own_position, ahead[others], velocities[others], mission.obstacles, params)
+    # The threats are placed `delay` on like everything else: their states are that much older
+    # by the time the setpoint acts.
+    other_ages = None if ages is None else np.asarray(ages, np.float64)[others] + delay
+    if lost is not None and delay > 0.0:
+        lost = lost + np.array([0.0, 0.0, delay])
+    threats = threat_set(
+        own_position, ahead[others], velocities[others], mission.obstacles, params, other_ages,
+        lost,
+    )  # fmt: skip
     solution = mpc.solve(
         own_position, speed, heading, reference, demand.heading, threats, setpoint_velocity
     )
