@@ -553,6 +553,42 @@ def test_mission_and_command_refusals() -> None:
         wire.decode_command(_command("abort", 999))
 
 
+@pytest.mark.parametrize(
+    ("number", "reason"),
+    [
+        ("1" + "0" * 400, "out_of_range"),  # was OverflowError out of the decoder
+        ("-" + "9" * 17, "out_of_range"),
+        (str(wire.MAX_JSON_INT + 1), "out_of_range"),
+        ("9" * 5000, "out_of_range"),  # beyond Python's own 4300-digit limit
+        ("1e400", "non_finite"),  # json reads it as inf
+        ("-1e309", "non_finite"),
+    ],
+)
+def test_a_json_number_beyond_a_float_is_refused_where_it_stands(number: str, reason: str) -> None:
+    """Found by the fuzz campaign (benchmarks/bench_fuzz.py): a 400-digit integer in a vehicle
+    model's field raised OverflowError out of `decode_vehicle`, through the GCS's vehicle ring
+    into its live loop; in a mission's parameters it passed the decoder and raised OverflowError
+    in `MissionSpec.from_wire`, which the agent waiting for its mission does not catch; 1e400
+    became inf inside the parameters. Now any such number is refused, in any field."""
+    vehicle = _doc(
+        wire.encode_vehicle(wire.VehicleMessage(1, "autopilot", {}, 2.5, 5.0, 30.0, 10.0, 0.5))
+    )
+    text = json.dumps({**vehicle, "jerk": "N"}).replace('"N"', number).encode()
+    assert _refused(wire.decode_vehicle, text).reason == reason
+    mission = _doc(
+        wire.encode_mission(
+            wire.MissionMessage("m", (1.0, 2.0), (), 30.0, (40.0, 14.0, 0.0), 20.0, {"k": 1.0})
+        )
+    )
+    for where in ("params", "target"):
+        body = {**mission, where: {"k": "N"} if where == "params" else [1.0, "N"]}
+        text = json.dumps(body).replace('"N"', number).encode()
+        assert _refused(wire.decode_mission, text).reason == reason
+    assert wire.decode_command(_command("go", 0)).target_id == 0  # small integers still pass
+    edge = json.dumps({**mission, "params": {"k": wire.MAX_JSON_INT, "j": 1e308}}).encode()
+    assert wire.decode_mission(edge).params == {"k": wire.MAX_JSON_INT, "j": 1e308}
+
+
 def test_keys() -> None:
     assert wire.state_key("alpha", 7) == "meshswarm/alpha/uav/7/state"
     assert wire.agent_id_of_state_key("meshswarm/alpha/uav/7/state") == 7

@@ -70,6 +70,9 @@ MAX_SEQ: Final = 2**32 - 1
 MAX_TIME_BOOT_MS: Final = 2**32 - 1
 MAX_LIST: Final = 1024
 """Longest list (obstacles) accepted in one JSON message."""
+MAX_JSON_INT: Final = 2**53
+"""Largest integer magnitude in a JSON message (what a float holds exactly): beyond it, and any
+number beyond a float (1e400), is refused before a field is read."""
 MAX_DIAG_TICKS: Final = 255
 """Most ticks one diag carries (its count is a byte)."""
 MAX_PREDICTED: Final = 255
@@ -844,11 +847,33 @@ def _reject_constant(name: str) -> Any:
     raise WireError("non_finite", f"JSON constant {name} is not allowed")
 
 
+def _json_float(text: str) -> float:
+    # json reads 1e400 as inf: refused here, so no decoded field (params included) holds one.
+    value = float(text)
+    if not math.isfinite(value):
+        raise WireError("non_finite", f"JSON number {text[:40]} is beyond a float")
+    return value
+
+
+def _json_int(text: str) -> int:
+    # A 400-digit integer would pass json and then raise OverflowError, not WireError, wherever
+    # it meets float() (a decoder's range check, the mission's parameters); the digits are
+    # counted first, so a long one costs no conversion either.
+    if len(text.lstrip("-")) > len(str(MAX_JSON_INT)) or abs(int(text)) > MAX_JSON_INT:
+        raise WireError("out_of_range", f"JSON integer {text[:40]} beyond +-{MAX_JSON_INT}")
+    return int(text)
+
+
 def _load(payload: bytes | bytearray | memoryview, kind: str) -> dict[str, Any]:
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise WireError("too_large", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
     try:
-        doc = json.loads(bytes(payload), parse_constant=_reject_constant)
+        doc = json.loads(
+            bytes(payload),
+            parse_constant=_reject_constant,
+            parse_float=_json_float,
+            parse_int=_json_int,
+        )
     except WireError:
         raise
     except (ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
