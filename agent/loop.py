@@ -189,6 +189,9 @@ class Agent:
         )
         self.guidance: Guidance | None = None
         self._mission_msg: wire.MissionMessage | None = None
+        """The mission flown (the last update taken)."""
+        self._mission_seen: wire.MissionMessage | None = None
+        """The last mission payload looked at in flight, taken or not."""
         """The bus message the mission came from (None: from a file)."""
         self.response: VelocityResponse | None = None
         """The vehicle's velocity loop as read at preflight (None: the mission's model)."""
@@ -460,9 +463,12 @@ class Agent:
         lifted): the guidance flies the new map from the next tick. Anything else changed in
         it (target, parameters, frame) is refused: that is a new mission, not an update."""
         msg = self.bus.mission()
-        if msg is None or msg is self._mission_msg or self._mission_msg is None:
+        if msg is None or msg is self._mission_seen or self._mission_msg is None:
             return
-        previous, self._mission_msg = self._mission_msg, msg
+        self._mission_seen = msg  # looked at once; a refused one never becomes the baseline
+        previous = self._mission_msg
+        if msg == previous:  # the GCS's repeats of the mission flown: nothing to update
+            return
         same = dataclasses.replace(msg, obstacles=previous.obstacles) == previous
         if not same or self.guidance is None:
             log.error(
@@ -475,6 +481,7 @@ class Agent:
         except ConfigError as exc:
             log.error("agent %d: obstacle update refused: %s", self.config.agent_id, exc)
             return
+        self._mission_msg = msg
         log.warning(
             "agent %d: obstacle map updated in flight (%d obstacles)",
             self.config.agent_id, len(msg.obstacles),

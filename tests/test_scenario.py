@@ -213,6 +213,13 @@ BAD: list[tuple[str, tuple[str, str] | str, str]] = [
      "links"),
     ("latitude", "[geo]\norigin = [95.0, 14.0, 0.0]\n", "origin"),
     ("param range", "[params]\nspeed_min_mps = 6.0\n", "cruise_speed_mps"),
+    # A mission's guidance an agent could not build or tick (found by the fuzz campaign).
+    ("huge horizon", "[params]\nhorizon_steps = 1000000\n", "horizon_steps"),
+    ("huge polygon", "[params]\nspeed_polygon_sides = 10000000\n", "speed_polygon_sides"),
+    ("huge threat count", "[params]\nmax_threats = 1000000000\n", "max_threats"),
+    ("tick too short", "[params]\nsample_period_s = 1e-9\n", "sample_period_s"),
+    ("gain not finite", "[params]\nk_target = inf\n", "k_target"),
+    ("weight not finite", "[params]\nq_weights = [10.0, 10.0, nan, 10.0]\n", "q_weights"),
     # VehicleLimits words its own message; the key is named without quotes.
     ("vehicle range", "[vehicle]\naccel_min_mps2 = 1.0\n", "need accel_min_mps2 < 0"),
     ("solver name", "[params]\nsolver = 'gurobi'\n", "solver"),

@@ -235,6 +235,7 @@ class RingSubscription(Generic[T]):
     def __init__(self, sub: Any, capacity: int, decode: Callable[[bytes], Sequence[T]]) -> None:
         self._sub, self.capacity, self._decode = sub, capacity, decode
         self.rejected = 0
+        self._faulted = False
 
     def drain(self, limit: int | None = None) -> list[T]:
         """The messages of what waits now (at most `limit` payloads, by default one ring's
@@ -248,6 +249,11 @@ class RingSubscription(Generic[T]):
                 out.extend(self._decode(sample.payload.to_bytes()))
             except wire.WireError:
                 self.rejected += 1
+            except Exception:  # a decoder that is not total: a bug, but never the caller's crash
+                self.rejected += 1
+                if not self._faulted:
+                    self._faulted = True
+                    log.exception("bus decoder raised on a payload (refused; a bug to report)")
         return out
 
 

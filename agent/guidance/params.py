@@ -24,6 +24,15 @@ class ConfigError(ValueError):
 MAX_ACTUATION_DELAY_S = 2.0
 """Longest delay from a state measured to its setpoint acting that is taken as meant (ten
 periods at 5 Hz); beyond it a link is broken, not slow."""
+MAX_HORIZON_STEPS = 100
+"""Longest MPC horizon taken (the paper flies 10; 100 steps is already a QP of thousands)."""
+MIN_SAMPLE_PERIOD_S = 0.02
+MAX_SAMPLE_PERIOD_S = 2.0
+"""The guidance tick: at most 50 Hz (the loop counts whole milliseconds), at least 0.5 Hz."""
+MAX_POLYGON_SIDES = 64
+MAX_THREATS = 64
+"""Threats constrained in one MPC at most (the paper's 3 by default)."""
+MAX_SOLVER_ITER = 100_000
 
 
 @dataclass(frozen=True)
@@ -120,6 +129,13 @@ class GuidanceParams:
     of the active set ADMM found, exactly: a looser stop costs fewer iterations, not accuracy."""
 
     def __post_init__(self) -> None:
+        # Every number finite: a mission from the bus is checked here, and inf or nan would
+        # pass the sign checks below and break the QP or the loop's arithmetic later.
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            values = value if isinstance(value, tuple) else (value,)
+            if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+                raise ConfigError(f"parameter '{f.name}' must be finite, got {value!r}")
         positive = (
             "cruise_speed_mps",
             "speed_max_mps",
@@ -164,13 +180,28 @@ class GuidanceParams:
         _require(
             self.accel_tangential_min_mps2 < 0.0, "accel_tangential_min_mps2", "must be negative"
         )
-        _require(self.horizon_steps >= 2, "horizon_steps", "must be at least 2")
+        # Upper bounds keep a mission's guidance within what an agent can build and solve each
+        # tick (a horizon of 10**6 steps would ask for terabytes): far above any sensible value.
+        _require(
+            2 <= self.horizon_steps <= MAX_HORIZON_STEPS,
+            "horizon_steps",
+            f"must lie within [2, {MAX_HORIZON_STEPS}]",
+        )
+        _require(
+            MIN_SAMPLE_PERIOD_S <= self.sample_period_s <= MAX_SAMPLE_PERIOD_S,
+            "sample_period_s",
+            f"must lie within [{MIN_SAMPLE_PERIOD_S:g}, {MAX_SAMPLE_PERIOD_S:g}] s",
+        )
         _require(
             1 <= self.control_steps <= self.horizon_steps,
             "control_steps",
             "must lie within [1, horizon_steps]",
         )
-        _require(self.speed_polygon_sides >= 3, "speed_polygon_sides", "must be at least 3")
+        _require(
+            3 <= self.speed_polygon_sides <= MAX_POLYGON_SIDES,
+            "speed_polygon_sides",
+            f"must lie within [3, {MAX_POLYGON_SIDES}]",
+        )
         _require(
             1 <= self.lookahead_step <= self.horizon_steps,
             "lookahead_step",
@@ -181,14 +212,22 @@ class GuidanceParams:
             "lookahead_activation_deg",
             "must lie within (0, 180]",
         )
-        _require(self.max_threats >= 1, "max_threats", "must be at least 1")
+        _require(
+            1 <= self.max_threats <= MAX_THREATS,
+            "max_threats",
+            f"must lie within [1, {MAX_THREATS}]",
+        )
         _require(
             self.actuation_delay_s <= MAX_ACTUATION_DELAY_S,
             "actuation_delay_s",
             f"must be at most {MAX_ACTUATION_DELAY_S:g} s",
         )
         _require(self.ahead_blend_deg <= 90.0, "ahead_blend_deg", "must be at most 90")
-        _require(self.solver_max_iter >= 10, "solver_max_iter", "must be at least 10")
+        _require(
+            10 <= self.solver_max_iter <= MAX_SOLVER_ITER,
+            "solver_max_iter",
+            f"must lie within [10, {MAX_SOLVER_ITER}]",
+        )
         _require(all(w > 0 for w in self.q_weights), "q_weights", "must all be positive")
         _require(all(w > 0 for w in self.r_weights), "r_weights", "must all be positive")
         _require(
