@@ -17,6 +17,7 @@ from collections.abc import Callable
 import zenoh
 
 from agent.bus import BusConfigError, BusSettings, zenoh_config
+from agent.bus.session import close_quietly
 
 ROUTER_POLL_S = 0.2
 """How often the running router looks at its stop request."""
@@ -52,4 +53,4 @@ def serve(
         while not stop.wait(ROUTER_POLL_S):
             pass
     finally:
-        session.close()  # type: ignore[no-untyped-call]  # zenoh's stubs leave it untyped
+        close_quietly([], session)

@@ -9,6 +9,7 @@ import time
 from collections.abc import Iterator
 
 import pytest
+import zenoh
 
 from agent.bus import (
     Bus,
@@ -20,6 +21,7 @@ from agent.bus import (
     wire,
     zenoh_config,
 )
+from agent.bus.session import close_quietly
 from gcs.launch import free_port
 from tests.support.bus import SWARM, exchange, state, wait_until
 from tests.support.hostile import forge_state, schema3_state
@@ -222,3 +224,25 @@ def test_client_mode_without_a_router_fails_fast() -> None:
             SWARM, 2, time.monotonic, 5.0,
         )  # fmt: skip
     assert time.monotonic() - began < 15.0
+
+
+def test_a_close_that_times_out_is_logged_not_raised(caplog: pytest.LogCaptureFixture) -> None:
+    # Seen in the network lab at 30 % loss: Zenoh's close handshake timed out, the ZError
+    # escaped the GCS's ending and its summary was never written. Zenoh cannot be made to time
+    # out on demand here, so the session and publisher stand in for it.
+    class TimesOut:
+        closed = undeclared = False
+
+        def close(self) -> None:
+            self.closed = True
+            raise zenoh.ZError("close operation timed out!")
+
+        def undeclare(self) -> None:
+            self.undeclared = True
+            raise zenoh.ZError("undeclare timed out")
+
+    session, publisher = TimesOut(), TimesOut()
+    with caplog.at_level(logging.WARNING):
+        close_quietly([publisher], session)
+    assert session.closed and publisher.undeclared
+    assert "did not close cleanly" in caplog.text and "undeclare failed" in caplog.text

@@ -88,13 +88,8 @@ class Bus:
         if self._closed:
             return
         self._closed = True
-        # zenoh's stubs leave these untyped
-        for sub in self._subs:
-            sub.undeclare()  # type: ignore[no-untyped-call]
-        self._state_pub.undeclare()  # type: ignore[no-untyped-call]
-        self._diag_pub.undeclare()  # type: ignore[no-untyped-call]
-        self._vehicle_pub.undeclare()  # type: ignore[no-untyped-call]
-        self.session.close()  # type: ignore[no-untyped-call]
+        close_quietly([*self._subs, self._state_pub, self._diag_pub, self._vehicle_pub],
+                       self.session)  # fmt: skip
 
     # --- out ---------------------------------------------------------------------------------
 
@@ -227,6 +222,21 @@ class Bus:
         return RingSubscription(sub, 256, lambda payload: (wire.decode_vehicle(payload),))
 
 
+def close_quietly(entities: list[Any], session: Any) -> None:
+    """Undeclare, then close the session. Over a lossy link Zenoh's close handshake can time
+    out (ZError): the session is going either way, and a caller ending a run must still write
+    what it recorded, so that is logged, never raised."""
+    for entity in entities:
+        try:
+            entity.undeclare()
+        except zenoh.ZError as exc:
+            log.warning("bus: undeclare failed while closing (%s)", exc)
+    try:
+        session.close()
+    except zenoh.ZError as exc:
+        log.warning("bus: the session did not close cleanly (%s)", exc)
+
+
 class RingSubscription(Generic[T]):
     """Messages of one kind from every agent, waiting in a Zenoh ring until `drain` decodes them
     on the caller's thread (a payload may hold several: a diag carries ticks); undecodable
@@ -289,6 +299,4 @@ class SwarmEmulator:
         self._diags[diag.id].put(wire.encode_diag(diag))
 
     def close(self) -> None:
-        for pub in (*self._states.values(), *self._diags.values()):
-            pub.undeclare()  # type: ignore[no-untyped-call]  # zenoh's stubs leave it untyped
-        self.session.close()  # type: ignore[no-untyped-call]
+        close_quietly([*self._states.values(), *self._diags.values()], self.session)
