@@ -6,6 +6,7 @@ speaking for another vehicle; a session with another CA's certificate gets nothi
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -41,6 +42,7 @@ def swarm(tmp_path: Path) -> dict[str, Path]:
     )
 
 
+@contextlib.contextmanager
 def run_router(config: Path | None, port: int, scheme: str = "tls") -> Iterator[None]:
     """A router in a thread of this process until the test is done."""
     stop = threading.Event()
@@ -62,7 +64,7 @@ def run_router(config: Path | None, port: int, scheme: str = "tls") -> Iterator[
 @pytest.fixture
 def router(swarm: dict[str, Path]) -> Iterator[int]:
     port = free_port()
-    for _ in run_router(swarm["router"], port):
+    with run_router(swarm["router"], port):
         yield port
 
 
@@ -76,10 +78,13 @@ def test_a_router_session_needs_router_mode_and_an_endpoint() -> None:
 @pytest.mark.slow
 def test_clients_exchange_states_through_a_plain_router() -> None:
     port = free_port()
-    for _ in run_router(None, port, scheme="tcp"):
-        with client(1, None, port, tls=False) as a, client(2, None, port, tls=False) as b:
-            assert exchange(a, b, state(1, 0))[0].id == 1
-            assert exchange(b, a, state(2, 0))[0].id == 2
+    with (
+        run_router(None, port, scheme="tcp"),
+        client(1, None, port, tls=False) as a,
+        client(2, None, port, tls=False) as b,
+    ):
+        assert exchange(a, b, state(1, 0))[0].id == 1
+        assert exchange(b, a, state(2, 0))[0].id == 2
 
 
 @pytest.mark.slow
@@ -118,14 +123,13 @@ def test_without_its_access_control_the_router_forwards_a_spoof(
         certs / CA_CERT, certs / "router.pem", certs / "router-key.pem"
     )))  # fmt: skip
     port = free_port()
-    for _ in run_router(tls_only, port):
-        with (
-            client(1, swarm["agent-1"], port) as a,
-            client(3, swarm["agent-3"], port) as captured,
-        ):
-            exchange(captured, a, state(3, 0))
-            heard = heard_during_window(a, [captured], also=spoof_state_of(captured, 5))
-            assert set(heard) == {3, 5}
+    with (
+        run_router(tls_only, port), client(1, swarm["agent-1"], port) as a,
+        client(3, swarm["agent-3"], port) as captured,
+    ):
+        exchange(captured, a, state(3, 0))
+        heard = heard_during_window(a, [captured], also=spoof_state_of(captured, 5))
+        assert set(heard) == {3, 5}
 
 
 @pytest.mark.slow

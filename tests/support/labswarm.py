@@ -19,7 +19,6 @@ import json
 import shutil
 import subprocess
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -232,10 +231,3 @@ class LabSwarm:
 
     def logs(self) -> dict[str, str]:
         return {name: p.read_text(errors="replace") for name, p in self._logs.items()}
-
-
-@contextlib.contextmanager
-def lab_swarm(lab: NetLab, **kwargs: Any) -> Iterator[LabSwarm]:
-    swarm = LabSwarm(lab, **kwargs)
-    swarm.build()
-    yield swarm
