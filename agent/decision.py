@@ -29,6 +29,8 @@ PROGRESS_WINDOW_S = 60.0
 """A vehicle on a detour whose way to the target has not shortened by PROGRESS_MIN_M over this
 long, while still far from it, is blocked (a peer parked in the only gap of a wall)."""
 PROGRESS_MIN_M = 10.0
+LOST_NEAR_M = 80.0
+"""A lost peer this near (twice the paper's desired distance) when lost makes a vehicle hold."""
 
 
 class Kinematics(Protocol):
@@ -87,6 +89,8 @@ class Guidance:
         self.safety_overrides = 0
         self.last_override = False
         self.blocked = False
+        self.holding_for: tuple[int, ...] = ()
+        """Lost peers, near when lost, for whom this vehicle holds (none: it flies)."""
         self._progress: deque[float] = deque(
             maxlen=max(2, round(PROGRESS_WINDOW_S / p.sample_period_s))
         )
@@ -137,6 +141,23 @@ class Guidance:
             )  # fmt: skip
             self.blocked = True
 
+    def _near_a_lost_peer(self, own: Kinematics, peers: PeerView) -> bool:
+        """Whether a peer lost while it flew the mission, still tracked, was near when lost.
+        This vehicle cannot tell whether it is down (held where it stopped) or flying on behind
+        a partition, where it cannot see this one either: both hold (a multicopter can) until
+        they hear each other again or the track ends, and each is then where the other's
+        static threat says."""
+        if not peers.tracked.size:
+            self.holding_for = ()
+            return False
+        tracked = np.isin(peers.lost_ids, peers.tracked)
+        gaps = np.hypot(peers.lost[tracked, 0] - own.x, peers.lost[tracked, 1] - own.y)
+        near = tuple(int(k) for k in peers.lost_ids[tracked][gaps <= LOST_NEAR_M])
+        if near and near != self.holding_for:
+            log.info("agent %d: peer(s) %s lost nearby; holding", self.agent_id, list(near))
+        self.holding_for = near
+        return bool(near)
+
     def step(self, own: Kinematics, peers: PeerView) -> Decision:
         positions = np.vstack([[own.x, own.y], peers.positions])
         speeds = np.concatenate([[own.speed], peers.speeds])
@@ -152,6 +173,8 @@ class Guidance:
         self._watch_progress(route, int(peers.positions.shape[0]))
         if self.blocked:
             return self._hold(own, arrived, route)
+        if self._near_a_lost_peer(own, peers):
+            return dataclasses.replace(self._hold(own, arrived, route), blocked=False)
         base = self.shaper.base(np.array([own.vx, own.vy]))
         try:
             result = agent_tick(

@@ -34,6 +34,7 @@ from agent.mavlink.messages import OwnState, own_state
 from agent.mavlink.modes import Autopilot, FlightMode, custom_mode, mode_label
 from agent.mission import MissionSpec
 from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerClock, PeerTable
+from agent.plausibility import PositionGate
 from agent.vehicle import (
     ARDUCOPTER_PARAMS,
     DEFAULT_RESPONSE,
@@ -197,6 +198,11 @@ class Agent:
         """The vehicle's velocity loop as read at preflight (None: the mission's model)."""
         self._vehicle_message: wire.VehicleMessage | None = None
         self.own: OwnState | None = None
+        self.own_gate = PositionGate()
+        self._gating_since: int | None = None
+        """Vehicle time (ms) since which the own position has not been believed."""
+        self._failsafe_since = -math.inf
+        """Wall time the telemetry failsafe began (a heartbeat after it must show guided)."""
         self._diags: list[wire.DiagMessage] = []
         """Ticks' diagnostics not yet published (`_publish_diag`)."""
         self._ticks_per_diag = 1
@@ -217,10 +223,28 @@ class Agent:
     # --- publishing ----------------------------------------------------------------------------
 
     def _update_own(self) -> OwnState | None:
+        """The vehicle's state from its latest fix, its position through the plausibility gate
+        (a jump beyond what the speed allows, a GPS glitch, is dead-reckoned over instead): what
+        the guidance flies by and the swarm is told."""
         fix = self.link.fix
         if fix is None or self.spec is None:
             return None
-        self.own = own_state(fix, self.link.yaw, self.spec.origin)
+        own = own_state(fix, self.link.yaw, self.spec.origin)
+        if self.own is not None and own.time_boot_ms == self.own.time_boot_ms:
+            return self.own  # the same fix: gated once
+        gated = self.own_gate.check(own.time_boot_ms * 1e-3, own.x, own.y, own.vx, own.vy)
+        if not gated.trusted:
+            if self._gating_since is None:
+                self._gating_since = own.time_boot_ms
+                log.warning(
+                    "agent %d: own position jumped beyond what the speed allows; "
+                    "dead-reckoning", self.config.agent_id,
+                )  # fmt: skip
+            own = dataclasses.replace(own, x=gated.x, y=gated.y)
+        elif self._gating_since is not None:
+            log.warning("agent %d: own position plausible again", self.config.agent_id)
+            self._gating_since = None
+        self.own = own
         return self.own
 
     def publish_state(self) -> None:
@@ -443,7 +467,14 @@ class Agent:
                 self._telemetry_failsafe()
                 continue
             if self.current_status() == "failsafe_telemetry":
-                log.warning("agent %d: telemetry back; resuming", cfg.agent_id)
+                beat = link.heartbeat
+                if beat is None or beat.received_s < self._failsafe_since:
+                    # Back, but resumed only on a heartbeat since that still shows guided mode
+                    # (the watch above): a pilot or a failsafe may have taken it meanwhile.
+                    self._telemetry_failsafe()
+                    continue
+                log.warning("agent %d: telemetry back, still in guided mode; resuming",
+                            cfg.agent_id)  # fmt: skip
                 self.status = "guiding"
                 self.guidance.shaper.reset()
                 next_tick_ms = None
@@ -492,6 +523,7 @@ class Agent:
 
     def _telemetry_failsafe(self) -> None:
         if self.status == "guiding":
+            self._failsafe_since = self.clock()
             self.stats.telemetry_failsafes += 1
             log.error(
                 "agent %d: no telemetry for %.1f s; not commanding (the vehicle's own timeout "

@@ -9,9 +9,14 @@ matter for it:
 - its **silence**, the time since anything was heard from it: one silent for longer than
   `stale_after_s` is flagged stale (only a prediction); after `drop_after_s` it leaves the
   topology and is *lost*: a static threat where it was last predicted (a vehicle whose agent
-  went quiet is held by its autopilot once its last setpoint times out), until
-  `forget_after_s`, when it is forgotten. A link that is slow but steady makes a peer old,
-  never silent: latency alone neither flags nor drops it.
+  went quiet is held by its autopilot once its last setpoint times out), tracked for
+  `LOST_TRACK_S` (a vehicle near it holds meanwhile: its agent may be alive behind a partition),
+  until
+  `forget_after_s` (by default never), when it is forgotten. A link that is slow but steady
+  makes a peer old, never silent: latency alone neither flags nor drops it.
+- its **plausibility**: a reported position beyond what the peer's speed allows from its track
+  (a GPS glitch, a corrupted report) is not believed; the peer is dead-reckoned along its
+  reported velocity instead (`agent.plausibility`).
 
 The age needs the measurement's time on this agent's clock. With `clock="shared"` (the
 in-process simulator; vehicles on one `sitl-fleet`; synchronised clocks) a state's
@@ -24,6 +29,8 @@ which no receiver can tell from a clock offset without a common time.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -31,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.bus.wire import StateMessage
+from agent.plausibility import PositionGate
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -40,10 +48,29 @@ PEER_STALE_S = 1.0
 PEER_DROP_S = 3.0
 """Seconds of silence after which a peer leaves the topology and is lost: a static threat
 (the agent's default; ArduPilot holds a guided velocity setpoint 3 s, then stops)."""
-PEER_FORGET_S = 30.0
-"""Seconds of silence after which a lost peer is forgotten (at least the drop time). Bounded:
-the static threat is a guess of where a held vehicle is, and PX4 returns home after its
-offboard-loss hold (COM_FAIL_ACT_T, 5 s); ArduPilot holds longer, so this errs long."""
+PEER_FORGET_S = math.inf
+"""Seconds of silence after which a lost peer is forgotten (at least the drop time): by
+default never, within a mission. A vehicle whose agent went silent is held by its autopilot
+where it stopped (ArduPilot's guided timeout holds it until told otherwise), and a swarm that
+forgot it would fly into it; a peer heard again rejoins. Bounded only if asked
+(`forget_after_s`, e.g. for PX4 vehicles, which return home after their offboard-loss hold)."""
+REBOOT_STEP_S = 1.0
+"""A peer's clock going back by more than this (a reboot's time_boot_ms from zero; a late
+message is never that much older than one before it) starts its entry over."""
+MAX_EXTRAPOLATION_S = PEER_DROP_S
+"""A peer's state is extrapolated along its velocity for at most this long (ArduPilot's guided
+timeout: a vehicle whose agent stopped commanding is held after it), however old the state: an
+agent cut from its autopilot still says where it was, with its status, and must not be flown
+on in the prediction. The threat's room still grows with the full age."""
+LOST_TRACK_S = 30.0
+"""Seconds of silence a peer lost while it flew the mission is tracked (`PeerView.tracked`):
+an agent cannot tell a peer whose agent is down (held where it stopped) from one whose link to
+it alone is down (flying on, as behind a partition of the bus), so a vehicle near it holds as
+long (`agent.decision`), and the two hold alike."""
+MESH_STATUSES: frozenset[str] = frozenset({"ready", "guiding", "arrived", "blocked"})
+"""Statuses of a peer that flies the mission with the swarm (in its mesh and its arrival).
+Any other (its agent restarting, cut from its autopilot, overridden by a pilot, held after an
+abort) makes it only an obstacle: a static threat where it is predicted."""
 CLOCK_DRIFT = 1.0e-3
 """Seconds per second the estimated clock offset of a peer may creep up by (1000 ppm: far
 above a crystal's 50 ppm), so the least delay seen follows a drifting clock."""
@@ -78,6 +105,9 @@ class PeerView:
     """(G, 3) lost peers as rows (x, y, age): where each was last predicted, and how old its
     last state is."""
     lost_ids: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    tracked: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """Peers lost within LOST_TRACK_S while they flew the mission (also in `lost`): the
+    guidance of a vehicle near one holds meanwhile (`agent.decision`)."""
 
     def __post_init__(self) -> None:
         if self.ages.shape[0] != self.ids.shape[0]:
@@ -92,6 +122,8 @@ class _Entry:
     """When the state was measured, on this agent's clock."""
     offset_s: float
     """With clock "own": estimated (peer clock -> own clock) offset, least delay included."""
+    gate: PositionGate
+    """Its track's plausibility: a position beyond what its speed allows is not believed."""
     lost_at: FloatArray | None = None
     """Where it was predicted when it went silent past the drop time."""
 
@@ -121,6 +153,12 @@ class PeerTable:
         self._entries: dict[int, _Entry] = {}
         self.dropped_total = 0
         """Peers dropped from the topology after going silent, over the table's life."""
+        self._last_sent: dict[int, float] = {}
+        """Each peer's latest clock reading (kept when it is forgotten: a reboot shows)."""
+        self._own_clock: set[int] = set()
+        """Peers whose clock went back (rebooted) with a shared clock: read as on their own."""
+        self.implausible_total = 0
+        """Peer positions not believed (beyond what the peer's speed allows), over its life."""
 
     def update(self, state: StateMessage, heard_s: float) -> None:
         """Record a state heard at `heard_s`; own id and older sequence numbers are ignored
@@ -134,7 +172,13 @@ class PeerTable:
                 return
         else:
             entry = None  # new, or back after a silence: it may have restarted, clock and all
-        if self.clock == "shared":
+        last_sent = self._last_sent.get(state.id)
+        if last_sent is not None and sent_s < last_sent - REBOOT_STEP_S:
+            # Its clock went back: the vehicle rebooted, and its clock is no longer shared.
+            self._own_clock.add(state.id)
+            entry = None
+        self._last_sent[state.id] = sent_s
+        if self.clock == "shared" and state.id not in self._own_clock:
             # A measurement cannot be from the future: a clock ahead is read as no delay.
             offset = 0.0
             measured = min(sent_s, heard_s)
@@ -146,7 +190,13 @@ class PeerTable:
                 creep = CLOCK_DRIFT * max(heard_s - entry.heard_s, 0.0)
                 offset = min(entry.offset_s + creep, delay)
             measured = sent_s + offset
-        self._entries[state.id] = _Entry(state, heard_s, measured, offset)
+        # A peer back after a silence may have been anywhere meanwhile: its gate starts over.
+        gate = entry.gate if entry is not None else PositionGate()
+        gated = gate.check(measured, state.x, state.y, state.vx, state.vy)
+        if not gated.trusted:
+            self.implausible_total += 1
+            state = dataclasses.replace(state, x=gated.x, y=gated.y)
+        self._entries[state.id] = _Entry(state, heard_s, measured, offset, gate)
 
     def ids(self) -> list[int]:
         """Peers in the topology (heard within the drop time at the last view)."""
@@ -156,6 +206,8 @@ class PeerTable:
         """Peers known at now_s: predicted to now_s, the silent ones lost, then forgotten."""
         ids: list[int] = []
         lost_ids: list[int] = []
+        tracks: list[int] = []
+        """Lost peers that were flying the mission when they went silent, for LOST_TRACK_S."""
         for peer_id in sorted(self._entries):
             entry = self._entries[peer_id]
             silence = now_s - entry.heard_s
@@ -169,9 +221,14 @@ class PeerTable:
                     drop_s = entry.heard_s + self.drop_after_s
                     entry.lost_at = _predicted(entry, drop_s)
                 lost_ids.append(peer_id)
+                if silence <= LOST_TRACK_S and entry.state.status in MESH_STATUSES:
+                    tracks.append(peer_id)
             else:
                 entry.lost_at = None
-                ids.append(peer_id)
+                if entry.state.status in MESH_STATUSES:
+                    ids.append(peer_id)
+                else:  # heard, but not flying the mission: only an obstacle
+                    lost_ids.append(peer_id)
         m = len(ids)
         positions = np.empty((m, 2))
         speeds = np.empty(m)
@@ -187,20 +244,22 @@ class PeerTable:
             stale[row] = now_s - entry.heard_s > self.stale_after_s
             speeds[row] = entry.state.speed
             headings[row] = entry.state.heading
-        lost = np.empty((len(lost_ids), 3))
-        for row, peer_id in enumerate(lost_ids):
+        rows: list[tuple[int, FloatArray, float]] = []
+        for peer_id in lost_ids:
             entry = self._entries[peer_id]
-            assert entry.lost_at is not None
-            lost[row, :2] = entry.lost_at
-            lost[row, 2] = max(now_s - entry.measured_s, 0.0)
+            held = entry.lost_at if entry.lost_at is not None else _predicted(entry, now_s)
+            rows.append((peer_id, held, max(now_s - entry.measured_s, 0.0)))
+        lost = np.array([(*xy, age) for _, xy, age in rows], dtype=np.float64).reshape(-1, 3)
         return PeerView(
             np.asarray(ids, dtype=np.int64), positions, speeds, headings, stale, ages, lost,
-            np.asarray(lost_ids, dtype=np.int64),
+            np.asarray([peer_id for peer_id, _, _ in rows], dtype=np.int64),
+            np.asarray(tracks, dtype=np.int64),
         )  # fmt: skip
 
 
-def _predicted(entry: _Entry, at_s: float) -> FloatArray:
-    """The entry's state extrapolated along its velocity to `at_s` (never backwards)."""
+def _predicted(entry: _Entry, at_s: float, limit_s: float = MAX_EXTRAPOLATION_S) -> FloatArray:
+    """The entry's state extrapolated along its velocity to `at_s` (never backwards), for at
+    most `limit_s`: a state older than that says only where the vehicle was."""
     s = entry.state
-    age = max(at_s - entry.measured_s, 0.0)
+    age = min(max(at_s - entry.measured_s, 0.0), limit_s)
     return np.array((s.x + age * s.vx, s.y + age * s.vy))

@@ -27,6 +27,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.faults import Fault, build_faults, check_fault_ids
 from agent.guidance.geometry import wrap_angle
 from agent.guidance.params import (
     MAX_ACTUATION_DELAY_S,
@@ -340,6 +341,8 @@ class Scenario:
     """Geodetic placement for live runs."""
     agent: AgentOptions = field(default_factory=AgentOptions)
     """Options of the swarm-agent processes of live runs."""
+    faults: tuple[Fault, ...] = ()
+    """Faults injected in every run of it (`[[faults]]`, `agent.faults`), by start time."""
 
     def __post_init__(self) -> None:
         _check(bool(self.name), "name", "must not be empty")
@@ -370,6 +373,7 @@ class Scenario:
                 "ids",
                 f"of sim links[{i}] name vehicle(s) {beyond} beyond n = {swarm.n}",
             )
+        check_fault_ids(self.faults, swarm.n, "scenario")
         speed = self.initial_speed_mps
         _check(
             self.vehicle.speed_min_mps <= speed <= self.vehicle.speed_max_mps,
@@ -486,7 +490,7 @@ def load_scenario(path: Path, defaults_path: Path | None = None) -> Scenario:
     doc = _read_toml(path)
     where = str(path)
     header = ("name", "duration_s", "target", "arrival_radius_m")
-    sections = ("swarm", "obstacles", "params", "vehicle", "sim", "geo", "agent")
+    sections = ("swarm", "obstacles", "params", "vehicle", "sim", "geo", "agent", "faults")
     _refuse_unknown(doc, {*header, *sections}, where)
     for key in (*header, "swarm"):
         if key not in doc:
@@ -511,6 +515,7 @@ def load_scenario(path: Path, defaults_path: Path | None = None) -> Scenario:
     values["sim"] = _sim_options(_table(doc, "sim", where), f"{where} [sim]")
     values["geo"] = _build(GeoOptions, _table(doc, "geo", where), f"{where} [geo]")
     values["agent"] = _build(AgentOptions, _table(doc, "agent", where), f"{where} [agent]")
+    values["faults"] = build_faults(doc.get("faults", []), where)
     try:
         return Scenario(**values)
     except ConfigError as err:

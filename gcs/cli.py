@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 from tqdm import tqdm
 
 from agent.bus import BusConfigError, add_bus_flags, settings_from_args, wire
+from agent.faults import MAX_FAULTS, load_faults
 from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass
 from agent.scenario import (
     AgentOptions,
@@ -60,6 +61,12 @@ LIVE_EXIT_CODES = {
     "failed": EXIT_START_FAILED,
     "blocked": EXIT_BLOCKED,
 }
+
+
+FAULTS_HELP = (
+    "a fault schedule ([[faults]] tables, see the README's fault table) injected besides the "
+    "scenario's own [[faults]]"
+)
 
 
 def run_name(scenario: Scenario, seed: int) -> str:
@@ -117,11 +124,23 @@ def with_agent_args(scenario: Scenario, extra: Sequence[str]) -> Scenario:
     return dataclasses.replace(scenario, agent=agent)
 
 
+def with_faults(scenario: Scenario, path: str | None) -> Scenario:
+    """The scenario with a `--faults FILE`'s schedule added to its own `[[faults]]`."""
+    if path is None:
+        return scenario
+    extra = load_faults(Path(path), scenario.swarm.n)
+    schedule = tuple(sorted((*scenario.faults, *extra), key=lambda f: f.at_s))
+    if len(schedule) > MAX_FAULTS:
+        raise ConfigError(f"--faults {path}: {len(schedule)} faults in all; at most {MAX_FAULTS}")
+    return dataclasses.replace(scenario, faults=schedule)
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     overrides = parameter_overrides(args.set)
     if args.solver:
         overrides["solver"] = args.solver
     scenario = with_overrides(load_scenario(Path(args.scenario)), overrides)
+    scenario = with_faults(scenario, args.faults)
     if args.vehicle is not None or args.actuation_delay is not None:
         sim = dataclasses.replace(
             scenario.sim,
@@ -285,6 +304,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from gcs.record import SinkFactory, check_viewer_url, viewer_sinks
 
     scenario = with_agent_args(load_scenario(Path(args.scenario)), args.agent_arg)
+    scenario = with_faults(scenario, args.faults)
     if not (math.isfinite(args.speedup) and args.speedup > 0.0):
         raise ConfigError("--speedup must be a positive number")
     n = scenario.swarm.n
@@ -400,6 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--solver", choices=["osqp", "daqp", "daqp-miqp"], help="override the QP solver"
     )
     sim.add_argument("--no-record", action="store_true", help="skip the rerun recordings")
+    sim.add_argument("--faults", metavar="FILE", help=FAULTS_HELP)
     sim.add_argument(
         "--vehicle", choices=["ideal", "sitl"], default=None,
         help="ideal: eq. 1 flies the guidance inputs (the paper, default); sitl: the built-in "
@@ -542,6 +563,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="wall seconds for every vehicle to be heard and every agent ready (default 120)",
     )  # fmt: skip
     run.add_argument("--json", action="store_true", help="also print the summary on stdout")
+    run.add_argument("--faults", metavar="FILE", help=FAULTS_HELP)
     run.set_defaults(handler=cmd_run)
     return parser
 

@@ -30,6 +30,7 @@ from agent.bus import wire
 from agent.mavlink.codec import VEHICLE_KEY_FILE, SigningConfig, read_key_file
 from agent.scenario import Scenario, initial_states
 from gcs.certs import make_vehicle_keys
+from gcs.linkcut import LinkCutter
 from sitl.process import FleetProcess
 
 GCS_SLOT = 0
@@ -88,6 +89,7 @@ class SwarmLauncher:
         lat, lon, alt = scenario.geo.origin
         self.origin = frames.GeoPoint(lat, lon, alt)
         self.agents: dict[int, subprocess.Popen[bytes]] = {}
+        self._target_systems: dict[int, int | None] = {}
         self.ended: set[int] = set()
         """Agents ended on purpose (killed or stopped)."""
         self.ports = {k: free_port() for k in range(self.n + 1)}
@@ -100,6 +102,8 @@ class SwarmLauncher:
             self._use_keys({k: key_dir / VEHICLE_KEY_FILE.format(k) for k in range(1, self.n + 1)})
         self._fleet: FleetProcess | None = None
         self._stack = contextlib.ExitStack()
+        self.cutters: dict[int, LinkCutter] = {}
+        """Relays an agent's MAVLink link runs through, so a fault can cut it (by agent id)."""
 
     def endpoint(self, k: int) -> str:
         return f"tcp/127.0.0.1:{self.ports[k]}"
@@ -115,7 +119,9 @@ class SwarmLauncher:
         """The MAVLink connection each agent flies, by agent id."""
         if self.attach:
             return dict(enumerate(self.attach, start=1))
-        return {k: f"udpout:{host}:{port}" for k, (host, port) in self.fleet.addresses.items()}
+        addresses = dict(self.fleet.addresses)
+        addresses.update({k: cutter.address for k, cutter in self.cutters.items()})
+        return {k: f"udpout:{host}:{port}" for k, (host, port) in addresses.items()}
 
     @property
     def addresses(self) -> dict[int, tuple[str, int]]:
@@ -196,11 +202,39 @@ class SwarmLauncher:
         if not self.agents:
             # Registered after the fleet, so it runs first on close: agents end before vehicles.
             self._stack.callback(self.stop_agents)
-        log = (self.workdir / f"agent{k}.log").open("wb")
+        # A restarted agent's log goes on after the one it replaces.
+        log = (self.workdir / f"agent{k}.log").open("ab" if k in self.agents else "wb")
         self._stack.callback(log.close)
+        self._target_systems[k] = target_system
         self.agents[k] = subprocess.Popen(
             args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
         )
+
+    def restart_agent(self, k: int) -> None:
+        """A new process for agent k (its last one ended): it takes the mission from the bus."""
+        old = self.agents.get(k)
+        if old is not None and old.poll() is None:
+            raise RuntimeError(f"agent {k} is still running (pid {old.pid})")
+        self.ended.discard(k)
+        self.start_agent(k, self._target_systems.get(k))
+
+    def agent_pid(self, k: int) -> int | None:
+        proc = self.agents.get(k)
+        return proc.pid if proc is not None and proc.poll() is None else None
+
+    def use_link_cutters(self, ids: Sequence[int]) -> None:
+        """Run these agents' MAVLink links through relays a fault can cut (before they start)."""
+        for k in ids:
+            if k not in self.cutters:
+                self.cutters[k] = self._stack.enter_context(
+                    contextlib.closing(LinkCutter(self.fleet.addresses[k]))
+                )
+
+    def cut_link(self, k: int, cut: bool) -> None:
+        cutter = self.cutters.get(k)
+        if cutter is None:
+            raise RuntimeError(f"agent {k}'s MAVLink link has no relay to cut")
+        cutter.cut = cut
 
     def stop_agents(self) -> None:
         """SIGTERM every agent still running (by pid) and wait; kill any that hangs."""

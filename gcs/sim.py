@@ -23,7 +23,7 @@ import itertools
 import math
 import time
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 
 from agent.bus.wire import StateMessage, encode_state
 from agent.decision import Decision, Guidance
+from agent.faults import Fault
 from agent.guidance.qp import SolveStatus
 from agent.guidance.saa import Topology, d_mean, swarm_topology
 from agent.guidance.tick import Mission
@@ -39,6 +40,7 @@ from agent.mission import MissionSpec
 from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerTable
 from agent.scenario import Scenario, SimOptions, initial_states
 from agent.vehicle import ARDUCOPTER_PARAMS, HEADING, SPEED, response_from_params, tuned_for
+from gcs.faults_sim import FaultRun, arrival_reach_m
 from gcs.metrics import CommandLimits, RunMetrics
 from gcs.record.schema import SAFETY_OVERRIDE_EVENT
 from gcs.summary import RunSummary, run_summary
@@ -237,21 +239,33 @@ class SimBus:
         self._last_arrival = np.full((n, n), -math.inf)
         self._pending: dict[int, list[tuple[int, int, int, StateMessage]]] = {}
         self._tick = 0
+        self.extra_loss: FloatArray | None = None
+        """(n, n) loss share a fault adds on each path this tick (None: none)."""
+        self.extra_latency_s: FloatArray | None = None
+        """(n, n) delay a fault adds on each path this tick (None: none)."""
         self.sent = self.lost = self.capped = 0
         """Messages put on the links, lost on a path, dropped by a cap (over the run)."""
 
-    def deliver(self, broadcast: list[StateMessage]) -> list[tuple[int, StateMessage]]:
+    def deliver(
+        self, broadcast: list[StateMessage], deaf: NDArray[np.bool_] | None = None
+    ) -> list[tuple[int, StateMessage]]:
         """Send this tick's states; (receiver row, state) of what arrives now, by receiver,
-        then sender, then age."""
+        then sender, then age. `deaf`: vehicles whose agent is down this tick: they send
+        nothing and what reaches them is lost."""
         tick, n, links = self._tick, self.n, self.links
         self._tick += 1
         now = tick * self.dt
         xy = np.array([(m.x, m.y) for m in broadcast])
         heard = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=2) <= links.comm_range_m
         np.fill_diagonal(heard, False)
+        if deaf is not None:
+            heard[:, deaf] = False
         kept = np.ones((n, n), dtype=np.bool_)
-        if self._lossy:
-            kept = self.rng.random((n, n)) >= links.loss
+        loss = links.loss
+        if self.extra_loss is not None:
+            loss = 1.0 - (1.0 - loss) * (1.0 - self.extra_loss)
+        if self._lossy or self.extra_loss is not None:
+            kept = self.rng.random((n, n)) >= loss
         self._up.refill()
         self._down.refill()
         if self._up.capped:
@@ -264,6 +278,8 @@ class SimBus:
         self.lost += int((heard & ~kept).sum())
         heard &= kept
         delay = links.latency_s
+        if self.extra_latency_s is not None:
+            delay = delay + self.extra_latency_s
         if self._jittery:
             spread = self._jitter_rng.uniform(-1.0, 1.0, (n, n))
             delay = np.maximum(delay + links.jitter_s * spread, 0.0)
@@ -275,6 +291,8 @@ class SimBus:
                 (int(receiver), int(sender), tick, broadcast[sender])
             )
         arriving = sorted(self._pending.pop(tick, []), key=lambda a: a[:3])
+        if deaf is not None and deaf.any():
+            arriving = [a for a in arriving if not deaf[a[0]]]
         if self._down.capped and arriving:
             admitted = []
             for receiver, group in itertools.groupby(arriving, key=lambda a: a[0]):
@@ -309,9 +327,11 @@ def simulate(
     seed: int,
     sink: FrameSink | None = None,
     wall_clock: Callable[[], float] = time.perf_counter,
+    faults: Sequence[Fault] = (),
 ) -> RunOutcome:
-    """Fly one run of a scenario; stops on arrival (centroid within the arrival radius of the
-    target) or at duration_s. Deterministic for a given scenario and seed."""
+    """Fly one run of a scenario; stops on arrival (centroid of the vehicles flying the mission
+    within the arrival radius of the target) or at duration_s. Deterministic for a given
+    scenario and seed. `faults` are injected besides the scenario's own (`gcs.faults_sim`)."""
     params, limits = scenario.params, scenario.vehicle
     n, dt = scenario.swarm.n, params.sample_period_s
     rng = np.random.default_rng(seed)
@@ -345,6 +365,9 @@ def simulate(
     else:
         plant = IdealFleet(initial_states(scenario, seed), limits, physics_dt)
     agents = [Guidance(i + 1, spec) for i in range(n)]
+    schedule = sorted((*scenario.faults, *faults), key=lambda f: f.at_s)
+    faulted = FaultRun(schedule, n)
+    known = spec.mission
     bus = SimBus(LinkModel.from_options(scenario.sim, n), dt, rng, state_wire_bytes())
     metrics = RunMetrics(aircraft_radius=params.aircraft_radius_m)
     if sink is not None:
@@ -369,7 +392,16 @@ def simulate(
         positions = states[:, :2]
         velocities = plant.velocities().copy()
         measured = [_measured(row, v) for row, v in zip(states, velocities, strict=True)]
-        while reported and reported[0] <= now + 1e-9:
+        changes, restarts = faulted.begin(now)
+        for fault, starting in changes:
+            if event_sink is not None:
+                text = f"fault {'injected' if starting else 'over'}: {fault.describe()}"
+                event_sink.log_event(now, text, level="WARN" if starting else "INFO")
+        for i in restarts:  # a new process: the mission as known now, no peers yet
+            agents[i] = Guidance(i + 1, dataclasses.replace(spec, mission=known))
+            peers[i] = PeerTable(i + 1, PEER_STALE_S, PEER_DROP_S, clock=scenario.sim.peer_clock)
+        # The obstacles the swarm hears of while the GCS is lost are reported once it is back.
+        while reported and reported[0] <= now + 1e-9 and not faulted.now.gcs_lost:
             reported.popleft()
             obstacles = scenario.obstacles_at(now + 1e-9)
             known = Mission(spec.mission.target, obstacles)
@@ -379,12 +411,21 @@ def simulate(
                 event_sink.log_event(
                     now, f"obstacle map updated: {known.obstacles.shape[0]} obstacles"
                 )
-        for receiver, state in bus.deliver(_broadcast(tick, now, measured, boot_s)):
+        believed = faulted.believe(measured, now) if faulted.active else measured
+        broadcast = _broadcast(tick, now, believed, boot_s)
+        if faulted.active:
+            broadcast = faulted.messages(broadcast, now)
+            bus.extra_loss, bus.extra_latency_s = faulted.now.loss, faulted.now.latency_s
+        deaf = faulted.now.agent_down if faulted.active else None
+        for receiver, state in bus.deliver(broadcast, deaf):
             peers[receiver].update(state, now)
         decisions: list[Decision] = []
         for i in range(n):
             began = wall_clock()
-            decision = agents[i].step(measured[i], peers[i].view(now))
+            decision = faulted.uncommanded(i, now)
+            if decision is None:
+                decision = agents[i].step(believed[i], peers[i].view(now))
+                faulted.commanded(i, now, decision)
             tick_ms.append(1e3 * (wall_clock() - began))
             decisions.append(decision)
             if decision.result is not None:
@@ -421,7 +462,13 @@ def simulate(
                     "safety_override": float(decisions[i].safety_override),
                 }
                 diag_sink.log_diag(now, i + 1, values)
-        if np.linalg.norm(positions.mean(axis=0) - spec.mission.target) <= spec.arrival_radius_m:
+        if faulted.active:
+            faulted.observe(now, positions, states[:, SPEED])
+        flying = faulted.flying()
+        centroid = positions[flying].mean(axis=0) if flying.any() else None
+        if centroid is not None and (
+            np.linalg.norm(centroid - spec.mission.target) <= spec.arrival_radius_m
+        ):
             arrived_at = now
             break
         blocked = [i + 1 for i, d in enumerate(decisions) if d.blocked]
@@ -435,6 +482,8 @@ def simulate(
         if ends_at is not None and now >= ends_at:
             break
         plant.follow(decisions)
+        if faulted.active and faulted.coasting.any():
+            plant.coast(faulted.coasting)
         trace = plant.advance(dt)
         states = plant.horizontal.copy()
         metrics.observe_positions(trace, obstacles)
@@ -454,6 +503,12 @@ def simulate(
         limits=CommandLimits.of(spec.params),
     )
     summary["safety_overrides"] = sum(agent.safety_overrides for agent in agents)
+    if faulted.active:
+        reach = arrival_reach_m(spec.arrival_radius_m, params.desired_distance_m, n)
+        summary["faults"] = faulted.summary(
+            states[:, :2], states[:, SPEED], spec.mission.target, reach
+        )
+        summary["peer_positions_not_believed"] = sum(t.implausible_total for t in peers)
     summary["blocked"] = blocked
     summary["outcome"] = (
         "arrived" if arrived_at is not None else ("blocked" if blocked else "timeout")

@@ -68,6 +68,11 @@ class RunSummary(TypedDict):
     speedup: NotRequired[float]
     vehicle_models: NotRequired[dict[str, dict[str, Any]]]
     """Live runs: what each agent read of its vehicle (by agent id) and the model it flew by."""
+    faults: NotRequired[dict[str, Any]]
+    """Runs with faults injected: each fault and what the vehicles it struck did
+    (`gcs.faults_sim.FaultRun.summary`; live, `gcs.live.faults`)."""
+    peer_positions_not_believed: NotRequired[int]
+    """Peer positions the agents' plausibility gates replaced by dead reckoning."""
 
 
 def percentiles_ms(samples: list[float]) -> Percentiles:

@@ -132,6 +132,10 @@ class FleetCore:
         self._param_versions = [v.params_version for v in self.vehicles]
         self.dt = 1.0 / config.physics_hz
         self.now_s = 0.0
+        self.booted_s = np.zeros(n)
+        """Fleet time each vehicle's autopilot booted at: its own clock (time_boot_ms) counts
+        from there."""
+        self.reboots = [0] * n
         self.ticks = 0
         self.faults: Counter[int] = Counter()
         """Exceptions caught per vehicle index."""
@@ -168,13 +172,32 @@ class FleetCore:
         for msg in result.messages:
             counters["messages"] += 1
             try:
-                out: Outbox = vehicle.handle(msg, self.snapshot(index), self.now_s)
+                out: Outbox = vehicle.handle(msg, self.snapshot(index), self.clock_of(index))
                 packets.to_sender.extend(codec.encode(m) for m in out.to_sender)
                 packets.to_all.extend(codec.encode(m) for m in out.to_all)
             except Exception:
                 self._fault(index, "message handling")
+            if vehicle.reboot_requested:
+                self._reboot(index)
+                break  # the rest was sent to the autopilot that is gone
         self._refresh_model(index)
         return packets, bool(result.messages) or result.unsigned_rejected > 0
+
+    def clock_of(self, index: int) -> float:
+        """Vehicle `index`'s own time: seconds since its autopilot booted."""
+        return self.now_s - float(self.booted_s[index])
+
+    def _reboot(self, index: int) -> None:
+        """A new autopilot for vehicle `index`: disarmed (a vehicle in the air falls), in its
+        boot mode, its streams at their defaults and its clock from zero; its parameters, home
+        and signing kept (they live in its storage)."""
+        old = self.vehicles[index]
+        self.vehicles[index] = type(old)(
+            old.system_id, old.home, ready_after_s=self.config.ready_after_s, params=old.params
+        )
+        self.booted_s[index] = self.now_s
+        self.reboots[index] += 1
+        log.warning("vehicle %d: rebooted", old.system_id)
 
     def signing_summary(self, index: int) -> str | None:
         """'vehicle sysid=K signing: messages=N unsigned=U bad_signature=B replayed=R' for a
@@ -197,7 +220,7 @@ class FleetCore:
         rows: list[CommandRow] = []
         for i, vehicle in enumerate(self.vehicles):
             try:
-                row = vehicle.control(self.snapshot(i), self.now_s)
+                row = vehicle.control(self.snapshot(i), self.clock_of(i))
                 if len(row) != len(CommandRow._fields):
                     raise ValueError(f"command row of length {len(row)}")
                 rows.append(row)
@@ -211,7 +234,7 @@ class FleetCore:
         out: list[list[bytes]] = []
         for i, vehicle in enumerate(self.vehicles):
             try:
-                msgs: list[Message] = vehicle.telemetry(self.snapshot(i), self.now_s)
+                msgs: list[Message] = vehicle.telemetry(self.snapshot(i), self.clock_of(i))
             except Exception:
                 self._fault(i, "telemetry")
                 out.append([])

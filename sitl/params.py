@@ -84,6 +84,10 @@ def _sim_specs(gains: Gains) -> tuple[ParamSpec, ...]:
         ParamSpec("SIM_TAU_ALT", gains.tau_alt_s, 0.05, 10, "altitude loop time constant, s"),
         ParamSpec("SIM_TAU_CLMB", gains.tau_climb_s, 0.05, 10, "climb-rate lag, s"),
         ParamSpec("SIM_TAU_YAW", gains.tau_yaw_s, 0.05, 10, "yaw loop time constant, s"),
+        # A fault injector's knobs (after ArduPilot SITL's SIM_GPS1_GLTCH_*, in metres here):
+        # the position the vehicle reports jumps by them; it flies on where it truly is.
+        ParamSpec("SIM_GPS_GLITCH_E", 0.0, -10000, 10000, "reported position offset east, m"),
+        ParamSpec("SIM_GPS_GLITCH_N", 0.0, -10000, 10000, "reported position offset north, m"),
     )  # fmt: skip
 
 

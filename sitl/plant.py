@@ -48,6 +48,11 @@ class FleetPlant(Protocol):
         """Fly for duration_s; the (S, N, 2) positions at every physics step."""
         ...
 
+    def coast(self, rows: NDArray[np.bool_]) -> None:
+        """These vehicles got no new command this period: each keeps the velocity it was told
+        last (an autopilot flying its last setpoint until its timeout)."""
+        ...
+
 
 class IdealFleet:
     """The paper's ideal vehicle: eq. 1 with the inputs (u_V, u_psi) applied exactly, within the
@@ -71,6 +76,11 @@ class IdealFleet:
             r = d.result
             self._u_speed[i] = self.limits.accel_min_mps2 if r is None else r.u_speed
             self._u_heading[i] = 0.0 if r is None else r.u_heading
+
+    def coast(self, rows: NDArray[np.bool_]) -> None:
+        # eq. 1 with no input flies straight on at its speed
+        self._u_speed[rows] = 0.0
+        self._u_heading[rows] = 0.0
 
     def advance(self, duration_s: float) -> FloatArray:
         self._states, trace = step_fleet_traced(
@@ -125,6 +135,9 @@ class SetpointFleet:
 
     def follow(self, decisions: Sequence[Decision]) -> None:
         self.command(np.array([(d.v_east, d.v_north) for d in decisions]))
+
+    def coast(self, rows: NDArray[np.bool_]) -> None:
+        """Nothing to do: their last decision's setpoint was sent again."""
 
     def command(self, setpoints: FloatArray) -> None:
         """Send one velocity setpoint per vehicle now; each takes effect after the delay."""

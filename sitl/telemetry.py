@@ -85,6 +85,9 @@ class VehicleStatus:
     flight_sw_version: int
     param_capability: int
     """How parameter values travel (`sitl.params.ParamTable.param_capability`)."""
+    glitch_east_m: float = 0.0
+    glitch_north_m: float = 0.0
+    """A GPS glitch: how far the reported position is off (SIM_GPS_GLITCH_E / _N)."""
 
 
 def _ms(now_s: float) -> int:
@@ -100,7 +103,9 @@ def _cdeg_0_36000(angle_rad: float) -> int:
 
 
 def _position(snap: Snapshot, status: VehicleStatus) -> frames.GeoPoint:
-    return frames.enu_to_geodetic(snap.east, snap.north, snap.alt, status.home)
+    """Where the vehicle says it is (its estimate: the truth, unless a glitch is injected)."""
+    east, north = snap.east + status.glitch_east_m, snap.north + status.glitch_north_m
+    return frames.enu_to_geodetic(east, north, snap.alt, status.home)
 
 
 def heartbeat(status: VehicleStatus, snap: Snapshot, now_s: float) -> Message:
@@ -166,7 +171,8 @@ def global_position_int(status: VehicleStatus, snap: Snapshot, now_s: float) -> 
 
 
 def local_position_ned(status: VehicleStatus, snap: Snapshot, now_s: float) -> Message:
-    x, y, z = frames.enu_to_ned(snap.east, snap.north, snap.alt)
+    east, north = snap.east + status.glitch_east_m, snap.north + status.glitch_north_m
+    x, y, z = frames.enu_to_ned(east, north, snap.alt)
     vx, vy, vz = frames.enu_to_ned(snap.vel_east, snap.vel_north, snap.climb)
     return dialect.MAVLink_local_position_ned_message(_ms(now_s), x, y, z, vx, vy, vz)
 

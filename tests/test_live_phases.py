@@ -236,7 +236,7 @@ def test_the_go_is_repeated_every_go_repeat_s_until_every_agent_guides() -> None
     run, clock = make_run(script)
     run.pump()
     started = clock()
-    assert flight(run) == "arrived"
+    assert flight(run, b"mission") == "arrived"
     go = wire.encode_command(wire.CommandMessage("go"))
     puts = bus(run).puts
     assert all(key == wire.command_key("test") and payload == go for _, key, payload in puts)
@@ -251,7 +251,7 @@ def test_the_go_times_out_when_an_agent_never_guides() -> None:
     run, clock = make_run(lambda now: {**every("guiding"), 2: ("ready", (540.0, 100.0))})
     run.pump()
     started = clock()
-    assert flight(run) == "timeout"
+    assert flight(run, b"mission") == "timeout"
     assert clock() == started + GO_TIMEOUT_S + STEP
     assert run.reason.endswith(" s after the go: 1 guiding, 2 ready, 3 guiding")
     assert len(bus(run).puts) == GO_TIMEOUT_S / GO_REPEAT_S + 1  # at 0, 0.5, ... 20 s

@@ -4,6 +4,7 @@ own peer table, which then ages what it heard exactly as on board."""
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal
 
 import numpy as np
@@ -15,7 +16,7 @@ from agent.bus.wire import StateMessage
 from agent.decision import Guidance
 from agent.guidance.threats import uncertainty_cap
 from agent.mission import MissionSpec
-from agent.peers import PEER_DROP_S, PEER_FORGET_S, PEER_STALE_S, PeerTable
+from agent.peers import LOST_TRACK_S, PEER_DROP_S, PEER_FORGET_S, PEER_STALE_S, PeerTable
 from agent.scenario import Scenario, SimOptions, SwarmSpec
 from gcs.sim import LinkModel, Measured, SimBus, _broadcast, simulate
 from tests.support.decisions import Own
@@ -65,6 +66,7 @@ def test_lost_messages_leave_the_peer_predicted_then_lost() -> None:
     assert table.view(PEER_STALE_S + 0.01).stale.tolist() == [True]
     view = table.view(PEER_DROP_S + 0.01)
     assert view.ids.tolist() == [] and view.lost_ids.tolist() == [2]  # a static threat now
+    assert view.tracked.tolist() == [2]  # lost while it flew: tracked a while
 
 
 @pytest.mark.slow
@@ -156,8 +158,18 @@ def test_a_state_is_never_younger_than_its_silence(
                 assert view.ages[0] == pytest.approx(heard + 0.1 - round(sent, 3), abs=1e-3)
 
 
-def test_a_silent_peer_is_predicted_then_lost_as_a_static_threat_then_forgotten() -> None:
+def test_a_silent_peer_is_lost_as_a_static_threat_and_by_default_never_forgotten() -> None:
     table = PeerTable(1, PEER_STALE_S, PEER_DROP_S, clock="shared")
+    table.update(state(0.0, seq=1, sent_s=0.0), heard_s=0.0)
+    assert math.isinf(PEER_FORGET_S)
+    for later_s in (LOST_TRACK_S + 1.0, 60.0, 3600.0):  # its vehicle held where it stopped
+        np.testing.assert_allclose(table.view(later_s).lost[:, :2], [[5.0 * PEER_DROP_S, 0.0]])
+    assert table.dropped_total == 1
+
+
+def test_a_silent_peer_is_predicted_then_lost_as_a_static_threat_then_forgotten() -> None:
+    forget_s = LOST_TRACK_S + 10.0
+    table = PeerTable(1, PEER_STALE_S, PEER_DROP_S, clock="shared", forget_after_s=forget_s)
     table.update(state(0.0, seq=1, sent_s=0.0), heard_s=0.0)
     assert table.view(2.0).positions[0, 0] == pytest.approx(10.0)  # predicted, stale
     view = table.view(PEER_DROP_S + 1.0)
@@ -165,13 +177,13 @@ def test_a_silent_peer_is_predicted_then_lost_as_a_static_threat_then_forgotten(
     # Lost: held where it was predicted at the drop time, its state as old as it is.
     assert view.lost_ids.tolist() == [2]
     np.testing.assert_allclose(view.lost, [[5.0 * PEER_DROP_S, 0.0, PEER_DROP_S + 1.0]])
-    later = table.view(PEER_FORGET_S - 1.0)
+    later = table.view(forget_s - 1.0)
     np.testing.assert_allclose(later.lost[:, :2], [[5.0 * PEER_DROP_S, 0.0]])
     assert table.dropped_total == 1  # counted once
-    assert table.view(PEER_FORGET_S + 0.1).lost.shape == (0, 3)  # forgotten
+    assert table.view(forget_s + 0.1).lost.shape == (0, 3)  # forgotten
     # Heard again (restarted, sequence from 1): back in the topology.
-    table.update(state(40.0, seq=1, sent_s=PEER_FORGET_S + 1.0), heard_s=PEER_FORGET_S + 1.0)
-    view = table.view(PEER_FORGET_S + 1.0)
+    table.update(state(40.0, seq=1, sent_s=forget_s + 1.0), heard_s=forget_s + 1.0)
+    view = table.view(forget_s + 1.0)
     assert view.ids.tolist() == [2] and view.lost.shape == (0, 3)
 
 
@@ -189,11 +201,11 @@ def test_the_decision_step_avoids_a_lost_peer_and_grows_an_old_one() -> None:
     spec = MissionSpec.from_scenario(_open_field())
     own = Own(0.0, 0.0, 0.0, 5.0)  # flying north at 5 m/s
     table = PeerTable(1, PEER_STALE_S, PEER_DROP_S, clock="shared")
-    # Peer 2 hovered 25 m ahead and went silent 10 s ago; peer 3 hovers 20.6 m away, heard
-    # now, its state 1 s old.
+    # Peer 2 hovered 25 m ahead and went silent 40 s ago (no longer tracked: it is held
+    # there); peer 3 hovers 20.6 m away, heard now, its state 1 s old.
     table.update(hovering(2, 0.0, 25.0, sent_s=0.0), heard_s=0.0)
-    table.update(hovering(3, 18.0, 10.0, sent_s=9.0), heard_s=10.0)
-    view = table.view(10.0)
+    table.update(hovering(3, 18.0, 10.0, sent_s=39.0), heard_s=40.0)
+    view = table.view(40.0)
     assert view.lost_ids.tolist() == [2] and view.ids.tolist() == [3]
     decision = Guidance(1, spec).step(own, view)
     assert decision.result is not None

@@ -263,6 +263,13 @@ def test_threat_set_respects_d_safety_orders_nearest_first_and_caps(
         if clearance <= params.safety_distance_m:
             expected.append((clearance, ThreatKind.AIRCRAFT, m))
     expected.sort(key=lambda e: e[0])
+    # The nearest, but with a place for the nearest of each kind present (from two places).
+    chosen = expected[:max_threats]
+    for kind in (ThreatKind.OBSTACLE, ThreatKind.AIRCRAFT):
+        nearest = next((e for e in expected if e[1] is kind), None)
+        if max_threats >= 2 and nearest is not None and nearest not in chosen:
+            chosen = sorted([*chosen[: max_threats - 1], nearest], key=lambda e: e[0])
+    expected = chosen
     assert len(threats) == min(len(expected), max_threats)
     clearances = [t.clearance for t in threats]
     assert clearances == sorted(clearances)

@@ -104,7 +104,8 @@ def threat_set(
     other_ages: FloatArray | None = None,
     lost: FloatArray | None = None,
 ) -> list[Threat]:
-    """O_i of eq. 23, nearest first, at most params.max_threats long.
+    """O_i of eq. 23, nearest first, at most params.max_threats long (with room for the nearest
+    of each kind, `_keeping_each_kind`).
 
     other_positions/velocities: (M, 2) of the other aircraft, predicted to now; obstacles:
     (K, 3) rows (x, y, r). other_ages: (M,) seconds since each one's state was measured (None:
@@ -151,7 +152,23 @@ def threat_set(
             )
             threats.append(threat)
     threats.sort(key=lambda t: t.clearance)
-    return threats[: params.max_threats]
+    return _keeping_each_kind(threats, params.max_threats)
+
+
+def _keeping_each_kind(threats: list[Threat], limit: int) -> list[Threat]:
+    """The `limit` nearest threats, but never all of one kind while the other is near: the
+    nearest obstacle keeps a place among crowding aircraft (grown by their age, say, with the
+    swarm lost in a partition), and the nearest aircraft among obstacles (a narrow passage)."""
+    chosen = threats[:limit]
+    if limit < 2:
+        return chosen
+    for kind in (ThreatKind.OBSTACLE, ThreatKind.AIRCRAFT):
+        if any(t.kind is kind for t in chosen):
+            continue
+        nearest = next((t for t in threats if t.kind is kind), None)
+        if nearest is not None:
+            chosen = sorted([*chosen[: limit - 1], nearest], key=lambda t: t.clearance)
+    return chosen
 
 
 def collision_halfplanes(own_position: FloatArray, threat: Threat) -> tuple[FloatArray, FloatArray]:

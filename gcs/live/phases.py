@@ -12,6 +12,7 @@ import numpy as np
 from agent.bus import wire
 from agent.guidance.tick import Mission
 from agent.mission import MissionSpec
+from gcs.live.faults import LiveFaults
 from gcs.live.state import LiveRun, Outcome
 
 MISSION_REPEAT_S = 1.0
@@ -25,7 +26,7 @@ def fly(run: LiveRun, mission: bytes, preflight_timeout_s: float) -> Outcome:
     """Preflight (heartbeats, agents started, mission out, every agent ready), then the go and
     the watched flight."""
     outcome = preflight(run, mission, preflight_timeout_s)
-    return outcome if outcome is not None else flight(run)
+    return outcome if outcome is not None else flight(run, mission)
 
 
 def preflight(run: LiveRun, mission: bytes, timeout_s: float) -> Outcome | None:
@@ -72,13 +73,16 @@ def preflight(run: LiveRun, mission: bytes, timeout_s: float) -> Outcome | None:
         run.pump()
 
 
-def flight(run: LiveRun) -> Outcome:
-    """The go (t = 0), repeated until every agent guides, and the watched flight."""
+def flight(run: LiveRun, mission: bytes) -> Outcome:
+    """The go (t = 0), repeated until every agent guides, and the watched flight. An agent
+    that restarts in flight (waiting for its mission, then ready) is given the mission flown
+    (its obstacles as known now) and the go again: it rejoins, the mission goes on."""
     run.start_clock()
     run.event("go: every agent ready, t = 0")
+    run.mission = mission
     go = wire.encode_command(wire.CommandMessage("go"))
     go_deadline = run.clock() + GO_TIMEOUT_S
-    last_go = -math.inf
+    last_go = last_mission = -math.inf
     all_guiding = False
     while True:
         now = run.clock()
@@ -91,9 +95,15 @@ def flight(run: LiveRun) -> Outcome:
                     run.describe_agents()
                 )
                 return "timeout"
-            elif now - last_go >= GO_REPEAT_S:
-                last_go = now
-                run.bus.put_raw(wire.command_key(run.launcher.swarm), go)
+        statuses = [run.status.get(k) for k in run.ids]
+        if run.on_bus and (not all_guiding or "ready" in statuses) and now - last_go >= GO_REPEAT_S:
+            last_go = now
+            run.bus.put_raw(wire.command_key(run.launcher.swarm), go)
+        # A restarted agent says nothing until it has a mission: any agent silent gets it too.
+        missing = "waiting_mission" in statuses or not run.flying().all()
+        if run.on_bus and missing and now - last_mission >= MISSION_REPEAT_S:
+            last_mission = now
+            run.bus.put_raw(wire.mission_key(run.launcher.swarm), run.mission)
         if (outcome := flight_step(run)) is not None:
             return outcome
 
@@ -105,6 +115,8 @@ def flight_step(run: LiveRun) -> Outcome | None:
     flight loop and the GCS benchmark both run on it."""
     assert run.t0_ms is not None
     moved = run.pump()
+    if run.faults is not None:
+        step_faults(run, run.faults)
     positions = run.positions()
     assert positions is not None  # every vehicle's position was known before the go
     # Between ticks too (every CONTACT_CHECK_MS): no contact slips by between frames.
@@ -124,9 +136,14 @@ def flight_step(run: LiveRun) -> Outcome | None:
             report_obstacles(run, change)
     run.ticks = tick + 1
     run.observe(positions, moved, tick=True)
-    run.recorder.log_frame(run.frame(positions))
+    frame = run.frame(positions)
+    run.recorder.log_frame(frame)
+    if run.faults is not None:
+        run.faults.observe(run.time_s, positions, frame.speeds)
     radius = run.scenario.arrival_radius_m
-    if np.linalg.norm(positions.mean(axis=0) - run.scenario.target_array) <= radius:
+    flying = run.flying()
+    centroid = positions[flying].mean(axis=0) if flying.any() else None
+    if centroid is not None and np.linalg.norm(centroid - run.scenario.target_array) <= radius:
         run.arrived_at = run.time_s
         run.reason = f"centroid within {radius:.0f} m of the target"
         return "arrived"
@@ -139,13 +156,27 @@ def flight_step(run: LiveRun) -> Outcome | None:
     return None
 
 
+def step_faults(run: LiveRun, faults: LiveFaults) -> None:
+    """Inject and end what the schedule says now, and say so; a GCS back on the bus
+    republishes the mission (an obstacle reported meanwhile reaches the swarm now)."""
+    back = faults.step(run.clock_s())
+    run.on_bus = not faults.gcs_silent
+    for level, text in faults.take_events():
+        run.event(text, level=level)
+        run.say(f"{run.stamp()} {text}")
+    if back and run.mission:
+        run.bus.put_raw(wire.mission_key(run.launcher.swarm), run.mission)
+
+
 def report_obstacles(run: LiveRun, at_s: float) -> None:
     """Republish the mission with the obstacles known from `at_s` on (one reported in flight):
     the agents take it as an update of the mission they fly."""
     spec = MissionSpec.from_scenario(run.scenario)
     known = Mission(spec.mission.target, run.scenario.obstacles_at(at_s))
     update = dataclasses.replace(spec, mission=known).to_wire()
-    run.bus.put_raw(wire.mission_key(run.launcher.swarm), wire.encode_mission(update))
+    run.mission = wire.encode_mission(update)
+    if run.on_bus:  # a GCS off the bus reports it when it is back
+        run.bus.put_raw(wire.mission_key(run.launcher.swarm), run.mission)
     run.event(f"obstacle map updated: {known.obstacles.shape[0]} obstacles", level="WARN")
     run.say(f"{run.stamp()} obstacle map updated: {known.obstacles.shape[0]} obstacles")
 
@@ -163,7 +194,8 @@ def end_run(run: LiveRun, outcome: Outcome) -> None:
     run.say(f"{run.stamp()} mission ended: {outcome} ({run.reason}); holding every vehicle")
     # Blocked vehicles hold where they stopped, short of the obstacle: never sent home through it.
     command = wire.CommandMessage("hold" if outcome in ("arrived", "blocked") else "abort")
-    run.bus.put_raw(wire.command_key(run.launcher.swarm), wire.encode_command(command))
+    if run.on_bus:  # a lost GCS commands nothing: arrived agents hold by themselves
+        run.bus.put_raw(wire.command_key(run.launcher.swarm), wire.encode_command(command))
     deadline = run.clock() + ABORT_CONFIRM_S
     flying = ("guiding", "arrived", "ready")  # a blocked agent already holds its vehicle
     while run.clock() < deadline and any(run.status.get(k) in flying for k in run.ids):

@@ -23,11 +23,16 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, TextIO
 
+import numpy as np
+
 from agent import frames
 from agent.bus import Bus, BusConfigError, BusSettings, wire
+from agent.faults import Fault
 from agent.mission import MissionSpec
 from agent.scenario import Scenario
+from gcs.faults_sim import arrival_reach_m, fault_summary
 from gcs.launch import GCS_SLOT, JoinedSwarm, SwarmLauncher
+from gcs.live.faults import LiveFaults, check_live_faults
 from gcs.live.monitor import DiagFeed, DiagLog
 from gcs.live.phases import end_run, fly
 from gcs.live.state import AgentProcesses, LiveRun, Outcome, StopError, StopRequest
@@ -80,6 +85,7 @@ def run_live(
     join: JoinSettings | None = None,
     mavlink_signing: bool = True,
     mavlink_keys: Path | None = None,
+    faults: Sequence[Fault] = (),
 ) -> RunSummary:
     """Fly one live run; returns its summary (the `swarm-gcs sim` row plus `outcome`,
     `reason` and `recording`). Ends every child process before returning, on any exit.
@@ -90,7 +96,10 @@ def run_live(
     restored, so what it writes cannot be cut short by a second Ctrl-C or SIGTERM; clock: the
     wall clock of the run, its bus session and its diagnostics; mavlink_signing: sign the
     fleet it starts (fresh keys per vehicle); mavlink_keys: attached, the vehicles' keys
-    (vehicle-<k>.key)."""
+    (vehicle-<k>.key); faults: injected besides the scenario's own (`gcs.live.faults`; one
+    this run cannot inject raises ConfigError before anything starts)."""
+    schedule = sorted((*scenario.faults, *faults), key=lambda f: f.at_s)
+    check_live_faults(schedule, joined=join is not None, attached=bool(attach))
     out_dir.mkdir(parents=True, exist_ok=True)
     # Started here: a fresh key space, so no stray swarm can join in.
     swarm = join.swarm if join is not None else f"live-{uuid.uuid4().hex[:8]}"
@@ -116,11 +125,13 @@ def run_live(
                             stack, scenario, seed, out_dir, speedup, swarm, attach, diags,
                             autopilot, clock, mavlink_signing, mavlink_keys,
                         )  # fmt: skip
+                    injector = _injector(stack, schedule, launcher, watch)
                 except (RuntimeError, OSError, BusConfigError) as exc:
                     raise _StartError(f"could not start the swarm: {exc}") from exc
                 run = LiveRun(
                     scenario, launcher, bus, watch, diags, recorder, status_out, metrics,
                     stop=stop, diag_feed=feed, vehicle_feed=bus.subscribe_vehicles(), clock=clock,
+                    faults=injector,
                 )  # fmt: skip
                 outcome = fly(run, mission, preflight_timeout_s)
                 reason = run.reason
@@ -220,6 +231,26 @@ def _join(
     return JoinedSwarm(join.swarm), bus, watch, feed
 
 
+def _injector(
+    stack: contextlib.ExitStack,
+    schedule: Sequence[Fault],
+    launcher: AgentProcesses,
+    watch: MavlinkWatch,
+) -> LiveFaults | None:
+    """The run's fault injector (None without faults), with a cuttable relay in front of each
+    vehicle a cut_mavlink names; closed (every frozen agent resumed, every link restored)
+    before the launcher ends the processes."""
+    if not schedule:
+        return None
+    if not isinstance(launcher, SwarmLauncher):
+        raise RuntimeError("faults are injected only into a swarm this GCS started")
+    cut = {k for f in schedule if f.kind == "cut_mavlink" for k in f.ids}
+    launcher.use_link_cutters(sorted(cut))
+    injector = LiveFaults(schedule, launcher, watch)
+    stack.callback(injector.close)
+    return injector
+
+
 def _collisions(metrics: RunMetrics) -> str:
     parts = []
     if metrics.collided_pairs:
@@ -264,6 +295,14 @@ def _summary(
     if run is not None:
         summary["blocked"] = sorted(k for k in run.ids if run.status.get(k) == "blocked")
     summary["recording"], summary["speedup"] = "run.rrd", speedup
+    if run is not None and run.faults is not None and (positions := run.positions()) is not None:
+        speeds = np.array([run.watch.vehicles[k].speed for k in run.ids])
+        params = scenario.params
+        reach = arrival_reach_m(scenario.arrival_radius_m, params.desired_distance_m, len(run.ids))
+        doing = {k: run.status.get(k, "not heard") for k in run.ids}
+        summary["faults"] = fault_summary(
+            run.faults.records, doing, positions, speeds, scenario.target_array, reach
+        )
     if run is not None and run.vehicle_models:
         summary["vehicle_models"] = {
             str(k): {

@@ -13,12 +13,15 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol, TextIO
 
 import numpy as np
+from numpy.typing import NDArray
 
 from agent.bus import Bus, wire
 from agent.bus.session import VehicleSubscription
 from agent.guidance.geometry import heading_vector
 from agent.guidance.saa import d_mean, swarm_topology
+from agent.peers import MESH_STATUSES
 from agent.scenario import Scenario
+from gcs.live.faults import LiveFaults
 from gcs.live.monitor import (
     DIAG_FRESH_S,
     Alert,
@@ -42,6 +45,9 @@ Outcome = Literal[
 vehicle found no way left to the target and held."""
 
 STATUS_EVERY_S = 1.0
+AGENT_SILENT_S = 2.0
+"""Wall seconds without an agent's state after which its vehicle no longer counts as flying the
+mission (agents say their state every tick, 0.2 s of vehicle time)."""
 CONTACT_CHECK_MS = round(1000.0 * PHYSICS_SUBSTEP_S)
 """Vehicle milliseconds between contact checks at most: the in-process simulator's step."""
 COMMAND_FILL_FRAMES = 256
@@ -120,6 +126,12 @@ class LiveRun:
     vehicle_feed: VehicleSubscription | None = None
     """The agents' vehicle models (what each read of its vehicle), recorded as they change."""
     vehicle_models: dict[int, wire.VehicleMessage] = field(default_factory=dict)
+    faults: LiveFaults | None = None
+    """The run's fault schedule, acted on as the flight goes (None: none)."""
+    mission: bytes = b""
+    """The mission flown, as last published (its obstacles as known now)."""
+    on_bus: bool = True
+    """Whether the GCS is on the bus (False while a lose_gcs fault keeps it off)."""
     ending: bool = False
     """Set once the run's outcome is decided: polls no longer act on a stop request."""
     agent_heard: dict[int, float] = field(default_factory=dict)
@@ -232,10 +244,28 @@ class LiveRun:
         return ", ".join(f"{k} {self.status.get(k, 'not heard')}" for k in self.ids)
 
     def positions(self) -> FloatArray | None:
+        """Where every vehicle is, as watched (less the offset of a GPS glitch the run itself
+        injected: the truth is known there)."""
         xyz = [self.watch.vehicles[k].xyz for k in self.ids]
         if any(p is None for p in xyz):
             return None
-        return np.array([p[:2] for p in xyz if p is not None])
+        positions = np.array([p[:2] for p in xyz if p is not None])
+        if self.faults is not None:
+            for row, k in enumerate(self.ids):
+                if (offset := self.faults.truth_offsets.get(k)) is not None:
+                    positions[row] -= offset
+        return positions
+
+    def flying(self) -> NDArray[np.bool_]:
+        """Which vehicles fly the mission with the swarm (rows of `ids`): their agent heard
+        within AGENT_SILENT_S and in a mission status. The swarm's arrival counts only them: a
+        vehicle whose agent died, or whose autopilot rebooted, is held where it stopped."""
+        now = self.clock()
+        return np.array([
+            self.status.get(k) in MESH_STATUSES
+            and now - self.agent_heard.get(k, -math.inf) <= AGENT_SILENT_S
+            for k in self.ids
+        ], dtype=np.bool_)  # fmt: skip
 
     def vehicle_time_ms(self) -> int:
         return max(v.time_boot_ms for v in self.watch.vehicles.values())

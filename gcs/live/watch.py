@@ -236,6 +236,20 @@ class MavlinkWatch:
             if v.system_id is not None and not v.via_bus
         }
 
+    def send(self, k: int, msg: Message) -> bool:
+        """Send one message to vehicle k on the GCS's own link (signed where the link is);
+        False if the GCS has no link to it."""
+        for sock, (j, address, codec) in self._links.items():
+            if j == k:
+                with contextlib.suppress(OSError):
+                    sock.sendto(codec.encode(msg), address)
+                    return True
+        return False
+
+    def system_id(self, k: int) -> int | None:
+        v = self.vehicles.get(k)
+        return v.system_id if v is not None else None
+
     def take_events(self) -> list[tuple[int, str]]:
         out, self.events = self.events, []
         return out

@@ -106,6 +106,8 @@ class VehicleBase(CommandHandling, ServiceHandling):
             autopilot=self.AUTOPILOT,
             flight_sw_version=self.FLIGHT_SW_VERSION,
             param_capability=self.params.table.param_capability,
+            glitch_east_m=self.params["SIM_GPS_GLITCH_E"],
+            glitch_north_m=self.params["SIM_GPS_GLITCH_N"],
         )
 
     # --- telemetry -----------------------------------------------------------------------

@@ -96,6 +96,14 @@ class CommandHandling(VehicleState):
             return self._send_now(c.MAVLINK_MSG_ID_AUTOPILOT_VERSION, snap, now_s, out)
         if command == c.MAV_CMD_GET_HOME_POSITION:
             return self._send_now(c.MAVLINK_MSG_ID_HOME_POSITION, snap, now_s, out)
+        if command == c.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
+            if p[0] != 1.0:
+                return int(UNSUPPORTED)  # only "reboot the autopilot"
+            # Done by the fleet once the ack is out, whatever the state: a fault injector's
+            # tool (a real autopilot may refuse it in flight). The vehicle comes back
+            # disarmed, in its boot mode, its clock from zero, its parameters kept.
+            self.reboot_requested = True
+            return int(ACCEPTED)
         self.counters["unsupported_commands"] += 1
         return int(UNSUPPORTED)
 

@@ -57,6 +57,8 @@ class VehicleState:
         self.ready_after_s = ready_after_s
         self.params = params if params is not None else ParamStore(system_id, table=self.PARAMS)
         self.params_version = 0
+        self.reboot_requested = False
+        """Set by MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN; the fleet then boots a new autopilot."""
         """Bumped on every accepted PARAM_SET, so the fleet re-reads limits and gains."""
         self.counters: Counter[str] = Counter()
         self.mode = self.BOOT_MODE
