@@ -20,6 +20,7 @@ vehicle on loopback), and checks that each ended with the documented behaviour (
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import statistics
 from concurrent.futures import ProcessPoolExecutor
@@ -30,6 +31,7 @@ import numpy as np
 
 from agent.faults import Fault
 from agent.scenario import load_scenario, on_sitl_vehicle, scenario_dir
+from gcs.faults_sim import GUIDED_TIMEOUT_S
 from gcs.sim import simulate
 
 CAMPAIGN = (
@@ -123,6 +125,9 @@ def fly_live(name: str, kind: str, speedup: float, out: Path) -> dict[str, Any]:
     from gcs.live import run_live
 
     scenario = load_scenario(scenario_dir() / f"{name}.toml")
+    # Every setpoint safe to fly for the autopilot's guided timeout (README, "Faults").
+    hold = dataclasses.replace(scenario.params, setpoint_hold_s=GUIDED_TIMEOUT_S)
+    scenario = dataclasses.replace(scenario, params=hold)
     fault = campaign_fault(kind, 0, scenario.swarm.n)
     assert fault is not None
     summary = dict(run_live(scenario, 0, out / kind, speedup, status_out=None, faults=(fault,)))

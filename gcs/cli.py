@@ -304,7 +304,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from gcs.record import SinkFactory, check_viewer_url, viewer_sinks
 
     scenario = with_agent_args(load_scenario(Path(args.scenario)), args.agent_arg)
-    scenario = with_faults(scenario, args.faults)
+    scenario = with_overrides(with_faults(scenario, args.faults), parameter_overrides(args.set))
     if not (math.isfinite(args.speedup) and args.speedup > 0.0):
         raise ConfigError("--speedup must be a positive number")
     n = scenario.swarm.n
@@ -406,6 +406,16 @@ def _join_settings(args: argparse.Namespace) -> JoinSettings | None:
         raise ConfigError(f"--join: {exc}") from None
 
 
+def _add_set_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a guidance parameter, e.g. --set k_target=0.25 (repeatable)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="swarm-gcs", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -432,13 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --vehicle sitl: seconds from a state measured to its setpoint acting (a "
         "live run's tick latency times its speed-up)",
     )  # fmt: skip
-    sim.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a guidance parameter, e.g. --set k_target=0.25 (repeatable)",
-    )
+    _add_set_flag(sim)
     sim.set_defaults(handler=cmd_sim)
 
     figures = sub.add_parser("figures", help="draw the paper's figures from a run directory")
@@ -564,6 +568,7 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     run.add_argument("--json", action="store_true", help="also print the summary on stdout")
     run.add_argument("--faults", metavar="FILE", help=FAULTS_HELP)
+    _add_set_flag(run)
     run.set_defaults(handler=cmd_run)
     return parser
 

@@ -60,8 +60,10 @@ def test_a_live_run_survives_every_process_and_vehicle_fault_with_the_defined_be
     schedule = tmp_path / "faults.toml"
     schedule.write_text(SCHEDULE)
     out = tmp_path / "run"
+    # Every setpoint safe to fly for the autopilot's guided timeout (3 s): a cut link leaves
+    # the vehicle flying its last one that long (README, "Faults").
     code = main(["run", str(S1_N3), "--seed", "1", "--speedup", "3", "--out", str(out),
-                 "--faults", str(schedule)])  # fmt: skip
+                 "--faults", str(schedule), "--set", "setpoint_hold_s=3"])  # fmt: skip
     summary = json.loads((out / "summary.json").read_text())["runs"][0]
     assert code == EXIT_OK, summary["reason"]
     assert summary["outcome"] == "arrived"

@@ -21,6 +21,8 @@ class ConfigError(ValueError):
     """A configuration value or key was refused; the message names it."""
 
 
+MAX_SETPOINT_HOLD_S = 60.0
+"""Longest setpoint hold accepted (ArduCopter's GUID_TIMEOUT range)."""
 MAX_ACTUATION_DELAY_S = 2.0
 """Longest delay from a state measured to its setpoint acting that is taken as meant (ten
 periods at 5 Hz); beyond it a link is broken, not slow."""
@@ -110,6 +112,12 @@ class GuidanceParams:
     latency, the link to the autopilot, its loop). The MPC starts from the state predicted that
     far ahead: its own through the velocity-lag model under the setpoint in force (exact up to
     one sample period), the others' at constant velocity. 0: no compensation (the paper)."""
+    setpoint_hold_s: float = 0.0  # at most MAX_SETPOINT_HOLD_S
+    """How long the obstacle safety layer counts a setpoint as flown before a stop can follow
+    it; 0: one sample period. The autopilot's setpoint timeout (ArduCopter's GUID_TIMEOUT,
+    PX4's COM_OF_LOSS_T) keeps every setpoint safe should the link to the autopilot be lost
+    (it is then flown that long, and the vehicle must still stop short of every obstacle), at
+    the price of slower approaches to obstacles."""
     collision_slack_weight: float = 2.0e4
     """Linear penalty per metre of violated collision line r1 (exact-penalty slack)."""
     lookahead_slack_weight: float = 2.0e2
@@ -165,6 +173,7 @@ class GuidanceParams:
             "heading_inertia",
             "velocity_lag_s",
             "actuation_delay_s",
+            "setpoint_hold_s",
         )
         for name in non_negative:
             _require(getattr(self, name) >= 0.0, name, "must not be negative")
@@ -221,6 +230,11 @@ class GuidanceParams:
             self.actuation_delay_s <= MAX_ACTUATION_DELAY_S,
             "actuation_delay_s",
             f"must be at most {MAX_ACTUATION_DELAY_S:g} s",
+        )
+        _require(
+            self.setpoint_hold_s <= MAX_SETPOINT_HOLD_S,
+            "setpoint_hold_s",
+            f"must be at most {MAX_SETPOINT_HOLD_S:g} s",
         )
         _require(self.ahead_blend_deg <= 90.0, "ahead_blend_deg", "must be at most 90")
         _require(

@@ -48,7 +48,8 @@ class StoppingModel:
     delay_s: float
     """From the state measured to the setpoint acting."""
     period_s: float
-    """How long a setpoint is held before the next one."""
+    """How long a setpoint is held before the next one (or the autopilot's stop, when the link
+    to it is lost: `setpoint_hold_s`)."""
 
     @classmethod
     def from_params(cls, params: GuidanceParams) -> StoppingModel:
@@ -57,7 +58,7 @@ class StoppingModel:
             BRAKE_SHARE * brake,
             params.velocity_lag_s,
             params.actuation_delay_s,
-            params.sample_period_s,
+            max(params.sample_period_s, params.setpoint_hold_s),
         )
 
     @property
