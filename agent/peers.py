@@ -67,6 +67,10 @@ LOST_TRACK_S = 30.0
 an agent cannot tell a peer whose agent is down (held where it stopped) from one whose link to
 it alone is down (flying on, as behind a partition of the bus), so a vehicle near it holds as
 long (`agent.decision`), and the two hold alike."""
+PEER_BRAKE_MPS2 = 2.5
+"""Deceleration a peer is predicted to stop at once nobody commands it: ArduCopter's stock
+WPNAV_ACCEL, the gentlest of the loops flown here (a live kill showed the vehicle stopping
+8 m beyond a prediction that left the braking out)."""
 MESH_STATUSES: frozenset[str] = frozenset({"ready", "guiding", "arrived", "blocked"})
 """Statuses of a peer that flies the mission with the swarm (in its mesh and its arrival).
 Any other (its agent restarting, cut from its autopilot, overridden by a pilot, held after an
@@ -216,10 +220,9 @@ class PeerTable:
             elif silence > self.drop_after_s:
                 if entry.lost_at is None:
                     self.dropped_total += 1
-                    # Frozen where it was predicted when it went silent: after its last
-                    # setpoint times out a vehicle's autopilot holds it.
-                    drop_s = entry.heard_s + self.drop_after_s
-                    entry.lost_at = _predicted(entry, drop_s)
+                    # Frozen where it stops: after its last setpoint times out a vehicle's
+                    # autopilot brakes and holds it.
+                    entry.lost_at = _stop_point(entry)
                 lost_ids.append(peer_id)
                 if silence <= LOST_TRACK_S and entry.state.status in MESH_STATUSES:
                     tracks.append(peer_id)
@@ -257,9 +260,23 @@ class PeerTable:
         )  # fmt: skip
 
 
-def _predicted(entry: _Entry, at_s: float, limit_s: float = MAX_EXTRAPOLATION_S) -> FloatArray:
-    """The entry's state extrapolated along its velocity to `at_s` (never backwards), for at
-    most `limit_s`: a state older than that says only where the vehicle was."""
+def _predicted(entry: _Entry, at_s: float) -> FloatArray:
+    """The entry's state extrapolated to `at_s` (never backwards): along its velocity for
+    MAX_EXTRAPOLATION_S, then braking at PEER_BRAKE_MPS2 to a stop (a vehicle whose setpoints
+    stopped coming flies the last one until its autopilot's timeout, then stops)."""
     s = entry.state
-    age = min(max(at_s - entry.measured_s, 0.0), limit_s)
-    return np.array((s.x + age * s.vx, s.y + age * s.vy))
+    age = max(at_s - entry.measured_s, 0.0)
+    flown = min(age, MAX_EXTRAPOLATION_S)
+    x, y = s.x + flown * s.vx, s.y + flown * s.vy
+    speed = math.hypot(s.vx, s.vy)
+    braking = min(age - flown, speed / PEER_BRAKE_MPS2)
+    if braking > 0.0:
+        distance = speed * braking - 0.5 * PEER_BRAKE_MPS2 * braking * braking
+        x, y = x + s.vx / speed * distance, y + s.vy / speed * distance
+    return np.array((x, y))
+
+
+def _stop_point(entry: _Entry) -> FloatArray:
+    """Where the entry's vehicle comes to rest if nobody commands it from its state on."""
+    speed = math.hypot(entry.state.vx, entry.state.vy)
+    return _predicted(entry, entry.measured_s + MAX_EXTRAPOLATION_S + speed / PEER_BRAKE_MPS2)

@@ -17,7 +17,7 @@ from agent import frames
 from agent.bus.wire import StateMessage
 from agent.faults import Fault, load_faults
 from agent.guidance.params import ConfigError
-from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerTable
+from agent.peers import PEER_BRAKE_MPS2, PEER_DROP_S, PEER_STALE_S, PeerTable
 from agent.plausibility import GATE_MARGIN_M, TRUST_RESET_S, PositionGate
 from agent.scenario import Scenario, SwarmSpec, load_scenario, scenario_dir
 from gcs.cli import EXIT_BAD_INPUT, main
@@ -29,6 +29,10 @@ from tests.support.fleet_sim import HOME, Sim
 from tests.support.scenarios import S1_N3
 
 # --- the schedule ------------------------------------------------------------------------------
+
+STOP_X = 5.0 * PEER_DROP_S + 5.0**2 / (2.0 * PEER_BRAKE_MPS2)
+"""Where a peer last heard at x = 0 flying east at 5 m/s comes to rest: its last setpoint
+flown for the guided timeout, then a stop."""
 
 
 def write(tmp_path: Path, text: str) -> Path:
@@ -178,8 +182,9 @@ def test_a_peer_that_is_heard_but_not_flying_the_mission_is_only_an_obstacle() -
     table.update(peer(3, 1, 10.0, 40.0), 10.0)
     view = table.view(10.0)
     assert view.ids.tolist() == [3] and view.lost_ids.tolist() == [2]
-    # Its old state is flown on no further than a guided timeout, though ten seconds old.
-    assert view.lost[0, 0] == pytest.approx(5.0 * PEER_DROP_S) and view.lost[0, 2] == 10.0
+    # Its old state is flown on no further than a guided timeout and a stop, though ten
+    # seconds old.
+    assert view.lost[0, 0] == pytest.approx(STOP_X) and view.lost[0, 2] == 10.0
 
 
 def test_a_rebooted_peer_on_a_shared_clock_is_not_taken_for_an_ancient_one() -> None:

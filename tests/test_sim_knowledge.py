@@ -16,13 +16,24 @@ from agent.bus.wire import StateMessage
 from agent.decision import Guidance
 from agent.guidance.threats import uncertainty_cap
 from agent.mission import MissionSpec
-from agent.peers import LOST_TRACK_S, PEER_DROP_S, PEER_FORGET_S, PEER_STALE_S, PeerTable
+from agent.peers import (
+    LOST_TRACK_S,
+    PEER_BRAKE_MPS2,
+    PEER_DROP_S,
+    PEER_FORGET_S,
+    PEER_STALE_S,
+    PeerTable,
+)
 from agent.scenario import Scenario, SimOptions, SwarmSpec
 from gcs.sim import LinkModel, Measured, SimBus, _broadcast, simulate
 from tests.support.decisions import Own
 from tests.support.strategies import property_settings
 
 DT = 0.2
+
+STOP_X = 5.0 * PEER_DROP_S + 5.0**2 / (2.0 * PEER_BRAKE_MPS2)
+"""Where a peer last heard at x = 0 flying east at 5 m/s comes to rest: its last setpoint
+flown for the guided timeout, then a stop."""
 
 
 def bus(n: int, **links: float) -> SimBus:
@@ -163,7 +174,7 @@ def test_a_silent_peer_is_lost_as_a_static_threat_and_by_default_never_forgotten
     table.update(state(0.0, seq=1, sent_s=0.0), heard_s=0.0)
     assert math.isinf(PEER_FORGET_S)
     for later_s in (LOST_TRACK_S + 1.0, 60.0, 3600.0):  # its vehicle held where it stopped
-        np.testing.assert_allclose(table.view(later_s).lost[:, :2], [[5.0 * PEER_DROP_S, 0.0]])
+        np.testing.assert_allclose(table.view(later_s).lost[:, :2], [[STOP_X, 0.0]])
     assert table.dropped_total == 1
 
 
@@ -176,9 +187,9 @@ def test_a_silent_peer_is_predicted_then_lost_as_a_static_threat_then_forgotten(
     assert view.ids.tolist() == [] and table.ids() == [] and table.dropped_total == 1
     # Lost: held where it was predicted at the drop time, its state as old as it is.
     assert view.lost_ids.tolist() == [2]
-    np.testing.assert_allclose(view.lost, [[5.0 * PEER_DROP_S, 0.0, PEER_DROP_S + 1.0]])
+    np.testing.assert_allclose(view.lost, [[STOP_X, 0.0, PEER_DROP_S + 1.0]])
     later = table.view(forget_s - 1.0)
-    np.testing.assert_allclose(later.lost[:, :2], [[5.0 * PEER_DROP_S, 0.0]])
+    np.testing.assert_allclose(later.lost[:, :2], [[STOP_X, 0.0]])
     assert table.dropped_total == 1  # counted once
     assert table.view(forget_s + 0.1).lost.shape == (0, 3)  # forgotten
     # Heard again (restarted, sequence from 1): back in the topology.
