@@ -384,3 +384,15 @@ def test_a_vehicle_holds_while_a_peer_lost_nearby_is_tracked_then_flies_on() -> 
     later = table.view(LOST_TRACK_S + 1.0)  # its track over: a static threat, flown round
     assert later.tracked.tolist() == [] and later.lost_ids.tolist() == [2, 3]
     assert guidance.step(own, later).result is not None and guidance.holding_for == ()
+
+
+def test_the_gcs_takes_a_glitch_it_injected_out_of_the_position_only_where_it_shows() -> None:
+    from gcs.live.faults import LiveFaults
+
+    faults = LiveFaults([], processes=None, vehicles=None)  # type: ignore[arg-type]
+    faults.truth_offsets[2] = np.array([0.0, -50.0])
+    truth = [np.array([0.0, 1.0 * t]) for t in range(6)]
+    reported = [truth[0], truth[1], truth[2] + (0.0, -50.0), truth[3] + (0.0, -50.0), truth[4],
+                truth[5]]  # fmt: skip  # the glitch reaches the vehicle late, and ends
+    for t, r in zip(truth, reported, strict=True):
+        np.testing.assert_allclose(faults.truth(2, r), t)

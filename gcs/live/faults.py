@@ -15,7 +15,8 @@ How each fault is injected here:
 - reboot_vehicle: MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN to the vehicle (the built-in SITL reboots
   it: disarmed, its boot mode, its clock from zero);
 - gps_glitch: the built-in SITL's SIM_GPS_GLITCH_E / _N, set and later cleared over MAVLink; the
-  GCS's contact checks take the offset out (it knows the truth it distorted).
+  GCS's contact checks take the offset out where the vehicle reports it (`LiveFaults.truth`:
+  it knows the truth it distorted).
 The bus faults (cut_bus, impair_bus, partition_bus) need links the GCS does not own on
 loopback: they are refused here, and flown in the simulator or in the network lab.
 """
@@ -90,8 +91,9 @@ class LiveFaults:
     vehicles: Vehicles
     records: list[FaultRecord] = field(default_factory=list)
     truth_offsets: dict[int, FloatArray] = field(default_factory=dict)
-    """Each glitched vehicle's reported-position offset (the watch's positions minus it are
-    the truth)."""
+    """Each vehicle's GPS glitch offset, kept after the glitch too: the vehicle applies and
+    clears it when the parameter reaches it, a little after the GCS sent it (`truth`)."""
+    _truth: dict[int, FloatArray] = field(default_factory=dict)
     gcs_silent: bool = False
     events: list[tuple[str, str]] = field(default_factory=list)
     """(level, text) said since the last `take_events`."""
@@ -120,6 +122,20 @@ class LiveFaults:
     def observe(self, time_s: float, positions: FloatArray, speeds: FloatArray) -> None:
         for record in self.records:
             record.observe(time_s, positions, speeds)
+
+    def truth(self, k: int, reported: FloatArray) -> FloatArray:
+        """Where vehicle k is, from where it says it is: less the glitch offset the GCS injected
+        if the vehicle reports it (the reading nearer its last truth: a glitch jumps far beyond
+        what it flies between two reports)."""
+        offset = self.truth_offsets.get(k)
+        last = self._truth.get(k)
+        true = reported
+        if offset is not None and last is not None:
+            corrected = reported - offset
+            if np.linalg.norm(corrected - last) < np.linalg.norm(reported - last):
+                true = corrected
+        self._truth[k] = true
+        return true
 
     def take_events(self) -> list[tuple[str, str]]:
         out, self.events = self.events, []
@@ -168,8 +184,6 @@ class LiveFaults:
                 self._set_param(k, "SIM_GPS_GLITCH_N", float(offset[1]))
                 if begin:
                     self.truth_offsets[k] = offset
-                else:
-                    self.truth_offsets.pop(k, None)
 
     def _signal(self, k: int, sig: signal.Signals) -> None:
         pid = self.processes.agent_pid(k)

@@ -250,10 +250,9 @@ class LiveRun:
         if any(p is None for p in xyz):
             return None
         positions = np.array([p[:2] for p in xyz if p is not None])
-        if self.faults is not None:
+        if self.faults is not None and self.faults.truth_offsets:
             for row, k in enumerate(self.ids):
-                if (offset := self.faults.truth_offsets.get(k)) is not None:
-                    positions[row] -= offset
+                positions[row] = self.faults.truth(k, positions[row])
         return positions
 
     def flying(self) -> NDArray[np.bool_]:
