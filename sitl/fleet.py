@@ -192,9 +192,12 @@ class FleetCore:
         boot mode, its streams at their defaults and its clock from zero; its parameters, home
         and signing kept (they live in its storage)."""
         old = self.vehicles[index]
-        self.vehicles[index] = type(old)(
+        new = type(old)(
             old.system_id, old.home, ready_after_s=self.config.ready_after_s, params=old.params
         )
+        new.counters = old.counters  # the fleet's bookkeeping of the vehicle, not its state
+        new.counters["reboots"] += 1
+        self.vehicles[index] = new
         self.booted_s[index] = self.now_s
         self.reboots[index] += 1
         log.warning("vehicle %d: rebooted", old.system_id)
