@@ -37,7 +37,7 @@ import numpy as np
 from agent.faults import Fault
 from agent.guidance.params import ConfigError
 from agent.mavlink.codec import Message, dialect
-from gcs.faults_sim import FaultRecord
+from gcs.faults_sim import FaultRecord, FaultTwin
 from gcs.sim import FloatArray
 
 log = logging.getLogger(__name__)
@@ -97,26 +97,21 @@ class LiveFaults:
     gcs_silent: bool = False
     events: list[tuple[str, str]] = field(default_factory=list)
     """(level, text) said since the last `take_events`."""
-    _began: set[int] = field(default_factory=set)
-    _over: set[int] = field(default_factory=set)
     _frozen: set[int] = field(default_factory=set)
+    _twin: FaultTwin = field(init=False)
+    """Says which faults begin and end when, as in the simulator."""
 
     def __post_init__(self) -> None:
         self.records = [FaultRecord(f, f.vehicles) for f in self.faults]
+        self._twin = FaultTwin(self.faults, n=0)
 
     def step(self, time_s: float) -> bool:
         """Begin and end what is due at `time_s`; True if the GCS just came back on the bus
         (it republishes the mission)."""
         back = False
-        for index, fault in enumerate(self.faults):
-            if index not in self._began and time_s >= fault.at_s:
-                self._began.add(index)
-                self._act(fault, True)
-            ends = fault.ends_at_s if fault.kind != "reboot_vehicle" else math.inf
-            if index in self._began and index not in self._over and time_s >= ends:
-                self._over.add(index)
-                self._act(fault, False)
-                back |= fault.kind == "lose_gcs"
+        for fault, begins in self._twin.changes(time_s):
+            self._act(fault, begins)
+            back |= not begins and fault.kind == "lose_gcs"
         return back
 
     def observe(self, time_s: float, positions: FloatArray, speeds: FloatArray) -> None:
