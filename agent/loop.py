@@ -33,7 +33,7 @@ from agent.mavlink.link import Heartbeat, LinkError, MavlinkLink, ShutdownError
 from agent.mavlink.messages import OwnState, own_state
 from agent.mavlink.modes import Autopilot, FlightMode, custom_mode, mode_label
 from agent.mission import MissionSpec
-from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerClock, PeerTable
+from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerClock, PeerTable, PeerView
 from agent.plausibility import PositionGate
 from agent.vehicle import (
     ARDUCOPTER_PARAMS,
@@ -203,6 +203,8 @@ class Agent:
         """Vehicle time (ms) since which the own position has not been believed."""
         self._failsafe_since = -math.inf
         """Wall time the telemetry failsafe began (a heartbeat after it must show guided)."""
+        self._lost_said: set[int] = set()
+        """Peers lost in flight that the log has said so of (`_say_lost_peers`)."""
         self._diags: list[wire.DiagMessage] = []
         """Ticks' diagnostics not yet published (`_publish_diag`)."""
         self._ticks_per_diag = 1
@@ -535,6 +537,18 @@ class Agent:
             self._last_idle_publish = now
             self.publish_state()  # stale position, but the status tells the swarm and GCS
 
+    def _say_lost_peers(self, view: PeerView) -> None:
+        """Log each peer that fell silent in flight, and when it is heard again."""
+        lost = set(view.tracked.tolist())
+        if fresh := sorted(lost - self._lost_said):
+            log.warning(
+                "agent %d: peer(s) %s silent %.0f s: held as static threats where they stop",
+                self.config.agent_id, fresh, self.config.peer_drop_s,
+            )  # fmt: skip
+        if back := sorted(self._lost_said & set(view.ids.tolist())):
+            log.info("agent %d: peer(s) %s heard again", self.config.agent_id, back)
+        self._lost_said = (self._lost_said | lost) - set(back)
+
     def tick(self) -> None:
         """One guidance tick on the latest fix."""
         assert self.guidance is not None and self.spec is not None
@@ -542,9 +556,12 @@ class Agent:
         own = self._update_own()
         assert own is not None
         now_s = own.time_boot_ms * 1e-3
+        for vehicle in self.bus.take_vehicles():
+            self.peers.set_braking(vehicle.id, vehicle.accel_max_mps2)
         for state, heard_s in self.bus.take_states():
             self.peers.update(state, heard_s)
         view = self.peers.view(now_s)
+        self._say_lost_peers(view)
         decision: Decision | None = None
         if self.status in ("guiding", "blocked"):
             decision = self.guidance.step(own, view)

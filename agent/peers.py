@@ -68,9 +68,15 @@ an agent cannot tell a peer whose agent is down (held where it stopped) from one
 it alone is down (flying on, as behind a partition of the bus), so a vehicle near it holds as
 long (`agent.decision`), and the two hold alike."""
 PEER_BRAKE_MPS2 = 2.5
-"""Deceleration a peer is predicted to stop at once nobody commands it: ArduCopter's stock
-WPNAV_ACCEL, the gentlest of the loops flown here (a live kill showed the vehicle stopping
-8 m beyond a prediction that left the braking out)."""
+"""Deceleration a peer is predicted to stop at once nobody commands it, until its vehicle
+message says its own (`PeerTable.set_braking`): ArduCopter's stock WPNAV_ACCEL, the gentlest
+of the loops flown here (a live kill showed the vehicle stopping 8 m beyond a prediction that
+left the braking out)."""
+PEER_BRAKE_RANGE_MPS2 = (0.5, 15.0)
+"""The decelerations a peer's vehicle message is believed within (ArduCopter's WPNAV_ACCEL
+range 0.5-5 m/s^2, PX4's MPC_ACC_HOR_MAX 2-15 m/s^2, the paper's ideal vehicle 10): a claim
+beyond is clamped, so a garbled or hostile message cannot move a lost peer's stop point
+further than a real vehicle could."""
 MESH_STATUSES: frozenset[str] = frozenset({"ready", "guiding", "arrived", "blocked"})
 """Statuses of a peer that flies the mission with the swarm (in its mesh and its arrival).
 Any other (its agent restarting, cut from its autopilot, overridden by a pilot, held after an
@@ -128,6 +134,8 @@ class _Entry:
     """With clock "own": estimated (peer clock -> own clock) offset, least delay included."""
     gate: PositionGate
     """Its track's plausibility: a position beyond what its speed allows is not believed."""
+    brake_mps2: float
+    """The deceleration it stops at once nobody commands it."""
     lost_at: FloatArray | None = None
     """Where it was predicted when it went silent past the drop time."""
 
@@ -163,6 +171,20 @@ class PeerTable:
         """Peers whose clock went back (rebooted) with a shared clock: read as on their own."""
         self.implausible_total = 0
         """Peer positions not believed (beyond what the peer's speed allows), over its life."""
+        self._braking: dict[int, float] = {}
+        """Each peer's deceleration from its vehicle message (PEER_BRAKE_MPS2 until heard)."""
+
+    def set_braking(self, peer_id: int, decel_mps2: float) -> None:
+        """The deceleration peer `peer_id` stops at once nobody commands it (its vehicle model's
+        acceleration bound, symmetric on ArduCopter and PX4 loops), clamped to
+        PEER_BRAKE_RANGE_MPS2; kept over the peer's silences and restarts (the same airframe)."""
+        if peer_id == self.own_id or not math.isfinite(decel_mps2):
+            return
+        low, high = PEER_BRAKE_RANGE_MPS2
+        self._braking[peer_id] = min(max(decel_mps2, low), high)
+
+    def braking(self, peer_id: int) -> float:
+        return self._braking.get(peer_id, PEER_BRAKE_MPS2)
 
     def update(self, state: StateMessage, heard_s: float) -> None:
         """Record a state heard at `heard_s`; own id and older sequence numbers are ignored
@@ -200,7 +222,9 @@ class PeerTable:
         if not gated.trusted:
             self.implausible_total += 1
             state = dataclasses.replace(state, x=gated.x, y=gated.y)
-        self._entries[state.id] = _Entry(state, heard_s, measured, offset, gate)
+        self._entries[state.id] = _Entry(
+            state, heard_s, measured, offset, gate, self.braking(state.id)
+        )
 
     def ids(self) -> list[int]:
         """Peers in the topology (heard within the drop time at the last view)."""
@@ -222,6 +246,7 @@ class PeerTable:
                     self.dropped_total += 1
                     # Frozen where it stops: after its last setpoint times out a vehicle's
                     # autopilot brakes and holds it.
+                    entry.brake_mps2 = self.braking(peer_id)  # its vehicle message may be new
                     entry.lost_at = _stop_point(entry)
                 lost_ids.append(peer_id)
                 if silence <= LOST_TRACK_S and entry.state.status in MESH_STATUSES:
@@ -262,16 +287,17 @@ class PeerTable:
 
 def _predicted(entry: _Entry, at_s: float) -> FloatArray:
     """The entry's state extrapolated to `at_s` (never backwards): along its velocity for
-    MAX_EXTRAPOLATION_S, then braking at PEER_BRAKE_MPS2 to a stop (a vehicle whose setpoints
+    MAX_EXTRAPOLATION_S, then braking at its deceleration to a stop (a vehicle whose setpoints
     stopped coming flies the last one until its autopilot's timeout, then stops)."""
     s = entry.state
     age = max(at_s - entry.measured_s, 0.0)
     flown = min(age, MAX_EXTRAPOLATION_S)
     x, y = s.x + flown * s.vx, s.y + flown * s.vy
     speed = math.hypot(s.vx, s.vy)
-    braking = min(age - flown, speed / PEER_BRAKE_MPS2)
+    brake = entry.brake_mps2
+    braking = min(age - flown, speed / brake)
     if braking > 0.0:
-        distance = speed * braking - 0.5 * PEER_BRAKE_MPS2 * braking * braking
+        distance = speed * braking - 0.5 * brake * braking * braking
         x, y = x + s.vx / speed * distance, y + s.vy / speed * distance
     return np.array((x, y))
 
@@ -279,4 +305,4 @@ def _predicted(entry: _Entry, at_s: float) -> FloatArray:
 def _stop_point(entry: _Entry) -> FloatArray:
     """Where the entry's vehicle comes to rest if nobody commands it from its state on."""
     speed = math.hypot(entry.state.vx, entry.state.vy)
-    return _predicted(entry, entry.measured_s + MAX_EXTRAPOLATION_S + speed / PEER_BRAKE_MPS2)
+    return _predicted(entry, entry.measured_s + MAX_EXTRAPOLATION_S + speed / entry.brake_mps2)

@@ -12,9 +12,14 @@ radius). Prints one row per fault: runs, swarm arrivals, unfailed vehicles arriv
 least separation and clearance, time to target (median; and of the same seeds with no fault),
 peer and own positions the plausibility gates did not believe.
 
-`--live` flies each fault a live run can inject (not the bus faults: those need the network
-lab) once, seed 0, with `swarm-gcs run`'s own code (sitl-fleet and one swarm-agent process per
-vehicle on loopback), and checks that each ended with the documented behaviour (`EXPECTED`).
+`--live` flies each fault a live run can inject on loopback once, seed 0, with `swarm-gcs run`'s
+own code (sitl-fleet and one swarm-agent process per vehicle on loopback), and checks that each
+ended with the documented behaviour (`EXPECTED`). `--live --lab` flies the bus faults instead, in
+the network lab (needs root): every vehicle and its agent on a host of its own, peer to peer,
+the GCS joined, striking the links between vehicles through its network hook
+(`tests.support.labfaults`).
+
+    python -m benchmarks.bench_faults --live --lab [--speedup 2]
 """
 
 from __future__ import annotations
@@ -102,6 +107,9 @@ EXPECTED = {
     "lose_gcs": "the swarm arrived and held",
     "reboot_vehicle": "out of guided mode, not commanded",
     "gps_glitch": "gated and arrived with the swarm",
+    "cut_bus": "its neighbours held, it rejoined and arrived with the swarm",
+    "impair_bus": "arrived with the swarm",
+    "partition_bus": "both sides held, rejoined and arrived with the swarm",
 }
 """The documented behaviour (README, "Faults") each live run must end with."""
 
@@ -135,15 +143,67 @@ def fly_live(name: str, kind: str, speedup: float, out: Path) -> dict[str, Any]:
     return summary
 
 
+LAB_KINDS = ("cut_bus", "impair_bus", "partition_bus")
+
+
+def fault_toml(fault: Fault) -> str:
+    """A `[[faults]]` table for a schedule file."""
+    lines = ["[[faults]]", f'kind = "{fault.kind}"', f"at_s = {fault.at_s}"]
+    if fault.ids:
+        lines.append(f"ids = {list(fault.ids)}")
+    for key in ("duration_s", "loss_probability", "latency_s"):
+        if (value := getattr(fault, key)) is not None:
+            lines.append(f"{key} = {value}")
+    if fault.groups:
+        lines.append(f"groups = {[list(g) for g in fault.groups]}")
+    return "\n".join(lines) + "\n"
+
+
+def fly_lab(name: str, kind: str, speedup: float, out: Path) -> dict[str, Any]:
+    from tests.support.labswarm import CLEAN, LabSwarm
+    from tests.support.netlab import NetLab
+
+    path = scenario_dir() / f"{name}.toml"
+    scenario = load_scenario(path)
+    fault = campaign_fault(kind, 0, scenario.swarm.n)
+    assert fault is not None
+    workdir = out / f"lab-{kind}"
+    workdir.mkdir(parents=True, exist_ok=True)
+    schedule = workdir / "faults.toml"
+    schedule.write_text(fault_toml(fault))
+    with NetLab() as lab:
+        swarm = LabSwarm(
+            lab, path, scenario, 0, "peer", CLEAN, workdir, speedup=speedup,
+            faults_path=schedule,
+        )  # fmt: skip
+        swarm.build()
+        swarm.start()
+        run = swarm.fly()
+    summary = dict(run.summary or {"outcome": f"no summary (exit {run.exit_code})"})
+    summary.setdefault("collisions_uav", -1)
+    summary.setdefault("collisions_obstacle", -1)
+    summary.setdefault("min_separation_m", None)
+    summary["fault"] = fault.describe()
+    return summary
+
+
 def main_live(args: argparse.Namespace) -> None:
-    kinds = [k for k in LIVE_KINDS if not args.kind or k in args.kind]
+    if args.lab:
+        from tests.support.netlab import lab_unavailable_reason
+
+        if (why := lab_unavailable_reason()) is not None:
+            raise SystemExit(f"bench_faults --lab: the network lab cannot run here: {why}")
+    pool = LAB_KINDS if args.lab else LIVE_KINDS
+    kinds = [k for k in pool if not args.kind or k in args.kind]
     out = Path(args.out)
-    print(f"{args.scenario} live at {args.speedup:g}x, seed 0, one run per fault")
+    where = "in the network lab (peer, GCS joined)" if args.lab else "on loopback"
+    print(f"{args.scenario} live {where} at {args.speedup:g}x, seed 0, one run per fault")
     print(f"{'fault':38s} {'outcome':9s} {'uav':>4s} {'obst':>4s} {'min sep':>7s} "
           f"{'unfailed':>9s}  behaviour")  # fmt: skip
     failures = []
     for kind in kinds:
-        s = fly_live(args.scenario, kind, args.speedup, out)
+        fly_one = fly_lab if args.lab else fly_live
+        s = fly_one(args.scenario, kind, args.speedup, out)
         block = s.get("faults") or {}
         ok = behaved(kind, s) and s["collisions_uav"] == 0 and s["collisions_obstacle"] == 0
         unfailed = f"{block.get('unfailed_arrived', 0)}/{block.get('unfailed', 0)}"
@@ -166,6 +226,7 @@ def main() -> None:
     parser.add_argument("--scenario", help="default s2_n10, live s1_n5")
     parser.add_argument("--kind", action="append", choices=CAMPAIGN, help="only these")
     parser.add_argument("--live", action="store_true", help="one live run per fault instead")
+    parser.add_argument("--lab", action="store_true", help="live: the bus faults, in the lab")
     parser.add_argument("--speedup", type=float, default=3.0, help="live: SITL speed-up")
     parser.add_argument("--out", default="runs/bench_faults", help="live: run directories")
     args = parser.parse_args()

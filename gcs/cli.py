@@ -301,6 +301,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from gcs.live import run_live
+    from gcs.live.nethook import parse_hook
     from gcs.record import SinkFactory, check_viewer_url, viewer_sinks
 
     scenario = with_agent_args(load_scenario(Path(args.scenario)), args.agent_arg)
@@ -349,12 +350,17 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(result, indent=2))
 
+    try:
+        hook = parse_hook(args.network_hook) if args.network_hook is not None else []
+    except ValueError as exc:
+        raise ConfigError(f"--network-hook: {exc}") from None
     summary = run_live(
         scenario, args.seed, out_dir, args.speedup,
         status_out=status, attach=attach, autopilot=args.autopilot, extra_sinks=sinks,
         finish=write, join=join, preflight_timeout_s=args.preflight_timeout,
         mavlink_signing=not args.no_mavlink_signing,
         mavlink_keys=Path(args.mavlink_keys) if args.mavlink_keys else None,
+        network_hook=hook,
     )  # fmt: skip
     code = LIVE_EXIT_CODES[summary["outcome"]]
     recording = out_dir / "run.rrd"
@@ -568,6 +574,13 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     run.add_argument("--json", action="store_true", help="also print the summary on stdout")
     run.add_argument("--faults", metavar="FILE", help=FAULTS_HELP)
+    run.add_argument(
+        "--network-hook", metavar="CMD",
+        help="the command that injects the bus faults of the schedule (cut_bus, impair_bus, "
+        "partition_bus) on the network it owns: run as CMD begin|end FAULT_JSON at each one's "
+        "begin and end (see the README's fault table; the network lab's is "
+        "tests.support.labfaults)",
+    )  # fmt: skip
     _add_set_flag(run)
     run.set_defaults(handler=cmd_run)
     return parser

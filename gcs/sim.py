@@ -340,9 +340,6 @@ def simulate(
     # when it is reported).
     obstacles = scenario.obstacles_at(0.0)
     reported = deque(scenario.obstacle_changes_s)
-    peers = [
-        PeerTable(i + 1, PEER_STALE_S, PEER_DROP_S, clock=scenario.sim.peer_clock) for i in range(n)
-    ]
     # Every vehicle's clock booted at its own time before the run, for the agents to find out.
     boot_s = (
         np.random.default_rng((seed, BOOT_STREAM)).uniform(0.0, MAX_BOOT_S, n)
@@ -365,6 +362,16 @@ def simulate(
     else:
         plant = IdealFleet(initial_states(scenario, seed), limits, physics_dt)
     agents = [Guidance(i + 1, spec) for i in range(n)]
+
+    def peer_table(i: int) -> PeerTable:
+        """Agent i's peer table, every peer's vehicle message heard (each agent publishes its
+        model at preflight and repeats it in flight)."""
+        table = PeerTable(i + 1, PEER_STALE_S, PEER_DROP_S, clock=scenario.sim.peer_clock)
+        for k in range(1, n + 1):
+            table.set_braking(k, spec.params.accel_tangential_max_mps2)
+        return table
+
+    peers = [peer_table(i) for i in range(n)]
     schedule = sorted((*scenario.faults, *faults), key=lambda f: f.at_s)
     faulted = FaultRun(schedule, n)
     known = spec.mission
@@ -399,7 +406,7 @@ def simulate(
                 event_sink.log_event(now, text, level="WARN" if starting else "INFO")
         for i in restarts:  # a new process: the mission as known now, no peers yet
             agents[i] = Guidance(i + 1, dataclasses.replace(spec, mission=known))
-            peers[i] = PeerTable(i + 1, PEER_STALE_S, PEER_DROP_S, clock=scenario.sim.peer_clock)
+            peers[i] = peer_table(i)
         # The obstacles the swarm hears of while the GCS is lost are reported once it is back.
         while reported and reported[0] <= now + 1e-9 and not faulted.now.gcs_lost:
             reported.popleft()

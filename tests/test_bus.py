@@ -3,6 +3,7 @@ endpoints on free ports), the admission filter and its counters."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -57,10 +58,11 @@ def pair() -> Iterator[tuple[Bus, Bus]]:
         a.close()
 
 
-def test_config_from_flags_turns_multicast_off() -> None:
+def test_config_from_flags_turns_multicast_and_gossip_off() -> None:
     settings = BusSettings(listen=("tcp/127.0.0.1:7447",), connect=("tcp/127.0.0.1:7448",))
     cfg = zenoh_config(settings)
     assert cfg.get_json("scouting/multicast/enabled") == "false"
+    assert cfg.get_json("scouting/gossip/enabled") == "false"
     assert "tcp/127.0.0.1:7448" in cfg.get_json("connect/endpoints")
     assert cfg.get_json("mode") == '"peer"'
     default = zenoh_config(BusSettings())
@@ -170,6 +172,22 @@ def test_mission_and_commands_cross_the_bus(pair: tuple[Bus, Bus]) -> None:
     wait_until(lambda: bool(b._commands), 5.0)
     assert b.take_commands() == [wire.CommandMessage("abort", 2)]  # not the one for agent 9
     assert b.rejected()["mission_malformed"] == 1
+
+
+@pytest.mark.slow
+def test_peers_vehicle_models_cross_the_bus_under_their_own_key(pair: tuple[Bus, Bus]) -> None:
+    a, b = pair
+    exchange(a, b, state(1, 0))
+    model = wire.VehicleMessage(1, "ArduCopter parameters", {}, 2.5, 5.0, 30.0, 10.0, 0.7)
+    a.put_raw(wire.vehicle_key(SWARM, 1), wire.encode_vehicle(dataclasses.replace(model, id=4)))
+    a.put_raw(wire.vehicle_key(SWARM, 1), b"garbage")
+    a.put_raw(wire.vehicle_key(SWARM, 2), wire.encode_vehicle(dataclasses.replace(model, id=2)))
+    a.publish_vehicle(model)
+    heard: list[wire.VehicleMessage] = []
+    wait_until(lambda: bool(heard.extend(b.take_vehicles()) or heard), 10.0)
+    assert heard == [model]  # not the one under another's key, nor b's own id
+    rejected = b.rejected()
+    assert rejected["vehicle_key_mismatch"] == 1 and rejected["vehicle_malformed"] == 1
 
 
 def test_filter_replay_window_and_restart() -> None:

@@ -17,7 +17,13 @@ from agent import frames
 from agent.bus.wire import StateMessage
 from agent.faults import Fault, load_faults
 from agent.guidance.params import ConfigError
-from agent.peers import PEER_BRAKE_MPS2, PEER_DROP_S, PEER_STALE_S, PeerTable
+from agent.peers import (
+    PEER_BRAKE_MPS2,
+    PEER_BRAKE_RANGE_MPS2,
+    PEER_DROP_S,
+    PEER_STALE_S,
+    PeerTable,
+)
 from agent.plausibility import GATE_MARGIN_M, TRUST_RESET_S, PositionGate
 from agent.scenario import Scenario, SwarmSpec, load_scenario, scenario_dir
 from gcs.cli import EXIT_BAD_INPUT, main
@@ -108,8 +114,9 @@ def test_a_scenario_carries_its_own_faults(tmp_path: Path) -> None:
 
 def test_a_live_run_refuses_what_it_cannot_inject() -> None:
     bus = Fault("cut_bus", 10.0, (1,), 5.0)
-    with pytest.raises(ConfigError, match="network lab"):
+    with pytest.raises(ConfigError, match="--network-hook"):
         check_live_faults([bus], joined=False, attached=False)
+    check_live_faults([bus], joined=True, attached=False, network_hook=True)  # the hook's
     with pytest.raises(ConfigError, match="started no agent"):
         check_live_faults([Fault("kill_agent", 1.0, (1,))], joined=True, attached=False)
     with pytest.raises(ConfigError, match="built-in SITL"):
@@ -185,6 +192,24 @@ def test_a_peer_that_is_heard_but_not_flying_the_mission_is_only_an_obstacle() -
     # Its old state is flown on no further than a guided timeout and a stop, though ten
     # seconds old.
     assert view.lost[0, 0] == pytest.approx(STOP_X) and view.lost[0, 2] == 10.0
+
+
+def test_a_lost_peer_stops_at_the_deceleration_its_vehicle_message_says() -> None:
+    def stop_x(braking: float | None) -> float:
+        table = PeerTable(1, PEER_STALE_S, PEER_DROP_S, clock="shared")
+        if braking is not None:
+            table.set_braking(2, braking)
+        table.update(peer(2, 1, 0.0, 0.0), 0.0)
+        return float(table.view(10.0).lost[0, 0])
+
+    assert stop_x(None) == pytest.approx(STOP_X)  # unheard: the gentlest stock loop
+    # The paper's ideal vehicle brakes at 10 m/s^2: it stops 3.75 m short of the default.
+    assert stop_x(10.0) == pytest.approx(5.0 * PEER_DROP_S + 25.0 / 20.0)
+    # A claim no multicopter flies is clamped to PEER_BRAKE_RANGE_MPS2.
+    low, high = PEER_BRAKE_RANGE_MPS2
+    assert stop_x(1e-3) == pytest.approx(5.0 * PEER_DROP_S + 25.0 / (2.0 * low))
+    assert stop_x(1e3) == pytest.approx(5.0 * PEER_DROP_S + 25.0 / (2.0 * high))
+    assert stop_x(math.nan) == pytest.approx(STOP_X)
 
 
 def test_a_rebooted_peer_on_a_shared_clock_is_not_taken_for_an_ancient_one() -> None:

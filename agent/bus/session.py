@@ -53,6 +53,8 @@ class Bus:
         self._states: deque[tuple[wire.StateMessage, float]] = deque()
         self._mission: wire.MissionMessage | None = None
         self._commands: deque[wire.CommandMessage] = deque()
+        self._vehicles: dict[int, wire.VehicleMessage] = {}
+        """Peers' vehicle models heard since the last `take_vehicles` (the latest of each)."""
         self.callback_errors = 0
         try:
             self.session = zenoh.open(zenoh_config(settings))
@@ -76,6 +78,9 @@ class Bus:
             self._state_sub,
             self.session.declare_subscriber(wire.mission_key(swarm), self._on_mission),
             self.session.declare_subscriber(wire.command_key(swarm), self._on_command),
+            self.session.declare_subscriber(
+                wire.all_vehicles_key(swarm), self._on_vehicle, allowed_origin=remote
+            ),
         ]
 
     def __enter__(self) -> Bus:
@@ -144,6 +149,9 @@ class Bus:
     def _on_command(self, sample: zenoh.Sample) -> None:
         self._guarded(self._handle_command, sample)
 
+    def _on_vehicle(self, sample: zenoh.Sample) -> None:
+        self._guarded(self._handle_vehicle, sample)
+
     def _handle_state(self, key: str, payload: bytes) -> None:
         with self._lock:
             state = self.filter.admit(key, payload)
@@ -177,6 +185,25 @@ class Bus:
             return
         with self._lock:
             self._commands.append(command)
+
+    def _handle_vehicle(self, key: str, payload: bytes) -> None:
+        vehicle = self._decode_or_count(wire.decode_vehicle, payload, "vehicle")
+        if vehicle is None or vehicle.id == self.own_id:
+            return
+        if wire.agent_id_of_key(key, "vehicle") != vehicle.id:
+            with self._lock:
+                self.filter.rejected["vehicle_key_mismatch"] += 1
+            self.warner.warn("vehicle_key_mismatch", f"{key}: carries id {vehicle.id}")
+            return
+        with self._lock:  # one entry per id: a flood costs at most one per agent id
+            self._vehicles[vehicle.id] = vehicle
+
+    def take_vehicles(self) -> list[wire.VehicleMessage]:
+        """Peers' vehicle models heard since the last call, the latest of each, by id."""
+        with self._lock:
+            out = [self._vehicles[k] for k in sorted(self._vehicles)]
+            self._vehicles.clear()
+        return out
 
     def take_states(self) -> list[tuple[wire.StateMessage, float]]:
         """Accepted peer states since the last call, with the clock reading when heard."""

@@ -47,7 +47,8 @@ class BusSettings:
 
 def zenoh_config(settings: BusSettings) -> zenoh.Config:
     """The session configuration: file (if any), then mode and endpoints. Explicit endpoints
-    switch multicast scouting off, so tests and fielded swarms join only whom they are told."""
+    switch multicast scouting and gossip off, so tests and fielded swarms join only whom they
+    are told."""
     try:
         config = (
             zenoh.Config.from_file(str(settings.config_file))
@@ -62,6 +63,10 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
             config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
         if settings.listen or settings.connect:
             config.insert_json5("scouting/multicast/enabled", "false")
+            # Nor does anyone gossip others' locators: every link is configured, and gossip's
+            # autoconnect races the configured dial after an outage near the lease time (the
+            # lab: a bus cut of 10 s left a pair of five peers deaf to each other for good).
+            config.insert_json5("scouting/gossip/enabled", "false")
     except (zenoh.ZError, OSError, ValueError) as exc:
         raise BusConfigError(f"zenoh configuration refused: {exc}") from exc
     return config

@@ -98,7 +98,7 @@ _SWARM_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _PARAM_NAME = re.compile(r"[A-Z0-9_]{1,16}")  # MAVLink parameter ids: at most 16 characters
 _REASON_NAME = re.compile(rb"[a-z0-9_]{1,40}")
 """A refusal reason counted in a diag (`WireError.reason`, the filter's, "<kind>_<reason>")."""
-_STATE_KEY = re.compile(r"meshswarm/([A-Za-z0-9_-]{1,64})/uav/(\d{1,3})/state")
+_UAV_KEY = re.compile(r"meshswarm/([A-Za-z0-9_-]{1,64})/uav/(\d{1,3})/([a-z]{1,16})")
 _JSON_VERSION = re.compile(rb'\{\s*"v"\s*:\s*(\d{1,9})\b')
 """The version of a JSON payload, read from its start (every encoder of this schema writes `v`
 first) without parsing the rest."""
@@ -159,10 +159,15 @@ def command_key(swarm: str) -> str:
     return f"meshswarm/{swarm}/command"
 
 
+def agent_id_of_key(key: str, kind: str) -> int | None:
+    """The <id> of a `meshswarm/<swarm>/uav/<id>/<kind>` key, or None if it is not one."""
+    match = _UAV_KEY.fullmatch(key)
+    return int(match[2]) if match and match[3] == kind else None
+
+
 def agent_id_of_state_key(key: str) -> int | None:
     """The <id> of a `meshswarm/<swarm>/uav/<id>/state` key, or None if it is not one."""
-    match = _STATE_KEY.fullmatch(key)
-    return int(match[2]) if match else None
+    return agent_id_of_key(key, "state")
 
 
 # --- messages ----------------------------------------------------------------------------------

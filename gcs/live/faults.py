@@ -17,8 +17,9 @@ How each fault is injected here:
 - gps_glitch: the built-in SITL's SIM_GPS_GLITCH_E / _N, set and later cleared over MAVLink; the
   GCS's contact checks take the offset out where the vehicle reports it (`LiveFaults.truth`:
   it knows the truth it distorted).
-The bus faults (cut_bus, impair_bus, partition_bus) need links the GCS does not own on
-loopback: they are refused here, and flown in the simulator or in the network lab.
+- cut_bus, impair_bus, partition_bus: the GCS owns no bus link; they go to the network's owner
+  through `swarm-gcs run --network-hook CMD` (`gcs.live.nethook`; the network lab's is
+  `tests.support.labfaults`), and without a hook they are refused before anything starts.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from agent.faults import Fault
 from agent.guidance.params import ConfigError
 from agent.mavlink.codec import Message, dialect
 from gcs.faults_sim import FaultRecord, FaultTwin
+from gcs.live.nethook import NetworkHook
 from gcs.sim import FloatArray
 
 log = logging.getLogger(__name__)
@@ -47,14 +49,16 @@ PROCESS_KINDS = frozenset({"kill_agent", "freeze_agent", "cut_mavlink"})
 SITL_KINDS = frozenset({"reboot_vehicle", "gps_glitch"})
 
 
-def check_live_faults(faults: Sequence[Fault], *, joined: bool, attached: bool) -> None:
+def check_live_faults(
+    faults: Sequence[Fault], *, joined: bool, attached: bool, network_hook: bool = False
+) -> None:
     """Refuse, before anything starts, a fault this kind of live run cannot inject."""
     for fault in faults:
         what = fault.describe()
-        if fault.kind in BUS_KINDS:
+        if fault.kind in BUS_KINDS and not network_hook:
             raise ConfigError(
-                f"fault {what}: on loopback the GCS owns no bus link to cut or impair; fly it "
-                "in the simulator (swarm-gcs sim --faults) or in the network lab"
+                f"fault {what}: the GCS owns no bus link to cut or impair; give the network's "
+                "owner as --network-hook CMD, or fly it in the simulator (swarm-gcs sim --faults)"
             )
         if joined and fault.kind in PROCESS_KINDS:
             raise ConfigError(f"fault {what}: joined, the GCS started no agent process")
@@ -87,8 +91,11 @@ class LiveFaults:
     """The schedule of one live run, stepped on the run's clock (mission seconds)."""
 
     faults: Sequence[Fault]
-    processes: Processes
+    processes: Processes | None
+    """The agents' processes (None when joined: no process fault was let in)."""
     vehicles: Vehicles
+    network: NetworkHook | None = None
+    """Who injects the bus faults (None: none was let in)."""
     records: list[FaultRecord] = field(default_factory=list)
     truth_offsets: dict[int, FloatArray] = field(default_factory=dict)
     """Each vehicle's GPS glitch offset, kept after the glitch too: the vehicle applies and
@@ -98,6 +105,8 @@ class LiveFaults:
     events: list[tuple[str, str]] = field(default_factory=list)
     """(level, text) said since the last `take_events`."""
     _frozen: set[int] = field(default_factory=set)
+    _on_network: set[int] = field(default_factory=set)
+    """Indices of the bus faults the hook was told began and not yet that they ended."""
     _twin: FaultTwin = field(init=False)
     """Says which faults begin and end when, as in the simulator."""
 
@@ -112,6 +121,8 @@ class LiveFaults:
         for fault, begins in self._twin.changes(time_s):
             self._act(fault, begins)
             back |= not begins and fault.kind == "lose_gcs"
+        if self.network is not None:
+            self.events += [("ERROR", text) for text in self.network.poll()]
         return back
 
     def observe(self, time_s: float, positions: FloatArray, speeds: FloatArray) -> None:
@@ -142,9 +153,15 @@ class LiveFaults:
             self._signal(k, signal.SIGCONT)
         self._frozen.clear()
         for fault in self.faults:
-            if fault.kind == "cut_mavlink":
+            if fault.kind == "cut_mavlink" and self.processes is not None:
                 for k in fault.ids:
                     self.processes.cut_link(k, False)
+        if self.network is not None:
+            for index in sorted(self._on_network):
+                self._act(self.faults[index], False)
+            failures = self.network.wait()
+            for text in failures:
+                log.error("%s", text)
 
     def _act(self, fault: Fault, begin: bool) -> None:
         verb = "injected" if begin else "over"
@@ -160,14 +177,21 @@ class LiveFaults:
         if kind == "lose_gcs":
             self.gcs_silent = begin
             return
+        if kind in BUS_KINDS:
+            assert self.network is not None  # refused up front without a hook
+            index = next(i for i, f in enumerate(self.faults) if f is fault)
+            (self._on_network.add if begin else self._on_network.discard)(index)
+            self.network.start(index, fault, begin)
+            return
         for k in fault.ids:
             if kind == "kill_agent":
-                (self.processes.kill_agent if begin else self.processes.restart_agent)(k)
+                processes = self._processes()
+                (processes.kill_agent if begin else processes.restart_agent)(k)
             elif kind == "freeze_agent":
                 self._signal(k, signal.SIGSTOP if begin else signal.SIGCONT)
                 (self._frozen.add if begin else self._frozen.discard)(k)
             elif kind == "cut_mavlink":
-                self.processes.cut_link(k, begin)
+                self._processes().cut_link(k, begin)
             elif kind == "reboot_vehicle":
                 self._command(k, dialect.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1.0)
             elif kind == "gps_glitch":
@@ -180,8 +204,13 @@ class LiveFaults:
                 if begin:
                     self.truth_offsets[k] = offset
 
+    def _processes(self) -> Processes:
+        if self.processes is None:  # refused up front: a joined GCS started no process
+            raise RuntimeError("the GCS started no agent process to act on")
+        return self.processes
+
     def _signal(self, k: int, sig: signal.Signals) -> None:
-        pid = self.processes.agent_pid(k)
+        pid = self._processes().agent_pid(k)
         if pid is not None:
             with contextlib.suppress(ProcessLookupError):  # it ended meanwhile
                 os.kill(pid, sig)

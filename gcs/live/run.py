@@ -34,6 +34,7 @@ from gcs.faults_sim import arrival_reach_m, fault_summary
 from gcs.launch import GCS_SLOT, JoinedSwarm, SwarmLauncher
 from gcs.live.faults import LiveFaults, check_live_faults
 from gcs.live.monitor import DiagFeed, DiagLog
+from gcs.live.nethook import NetworkHook
 from gcs.live.phases import end_run, fly
 from gcs.live.state import AgentProcesses, LiveRun, Outcome, StopError, StopRequest
 from gcs.live.watch import MavlinkWatch
@@ -86,6 +87,7 @@ def run_live(
     mavlink_signing: bool = True,
     mavlink_keys: Path | None = None,
     faults: Sequence[Fault] = (),
+    network_hook: Sequence[str] = (),
 ) -> RunSummary:
     """Fly one live run; returns its summary (the `swarm-gcs sim` row plus `outcome`,
     `reason` and `recording`). Ends every child process before returning, on any exit.
@@ -97,9 +99,12 @@ def run_live(
     wall clock of the run, its bus session and its diagnostics; mavlink_signing: sign the
     fleet it starts (fresh keys per vehicle); mavlink_keys: attached, the vehicles' keys
     (vehicle-<k>.key); faults: injected besides the scenario's own (`gcs.live.faults`; one
-    this run cannot inject raises ConfigError before anything starts)."""
+    this run cannot inject raises ConfigError before anything starts); network_hook: the
+    command that injects the bus faults (`gcs.live.nethook`)."""
     schedule = sorted((*scenario.faults, *faults), key=lambda f: f.at_s)
-    check_live_faults(schedule, joined=join is not None, attached=bool(attach))
+    check_live_faults(
+        schedule, joined=join is not None, attached=bool(attach), network_hook=bool(network_hook)
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     # Started here: a fresh key space, so no stray swarm can join in.
     swarm = join.swarm if join is not None else f"live-{uuid.uuid4().hex[:8]}"
@@ -125,7 +130,8 @@ def run_live(
                             stack, scenario, seed, out_dir, speedup, swarm, attach, diags,
                             autopilot, clock, mavlink_signing, mavlink_keys,
                         )  # fmt: skip
-                    injector = _injector(stack, schedule, launcher, watch)
+                    network = NetworkHook(network_hook, clock) if network_hook else None
+                    injector = _injector(stack, schedule, launcher, watch, network)
                 except (RuntimeError, OSError, BusConfigError) as exc:
                     raise _StartError(f"could not start the swarm: {exc}") from exc
                 run = LiveRun(
@@ -236,17 +242,19 @@ def _injector(
     schedule: Sequence[Fault],
     launcher: AgentProcesses,
     watch: MavlinkWatch,
+    network: NetworkHook | None,
 ) -> LiveFaults | None:
     """The run's fault injector (None without faults), with a cuttable relay in front of each
     vehicle a cut_mavlink names; closed (every frozen agent resumed, every link restored)
     before the launcher ends the processes."""
     if not schedule:
         return None
-    if not isinstance(launcher, SwarmLauncher):
-        raise RuntimeError("faults are injected only into a swarm this GCS started")
-    cut = {k for f in schedule if f.kind == "cut_mavlink" for k in f.ids}
-    launcher.use_link_cutters(sorted(cut))
-    injector = LiveFaults(schedule, launcher, watch)
+    processes: SwarmLauncher | None = None
+    if isinstance(launcher, SwarmLauncher):  # joined: only what needs no process of ours
+        processes = launcher
+        processes.use_link_cutters(sorted({k for f in schedule if f.kind == "cut_mavlink"
+                                           for k in f.ids}))  # fmt: skip
+    injector = LiveFaults(schedule, processes, watch, network)
     stack.callback(injector.close)
     return injector
 

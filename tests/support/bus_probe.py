@@ -1,11 +1,13 @@
 """A bus member for tests across the network lab, run inside a lab host:
 
     python -m tests.support.bus_probe --id 1 --seconds 8 [--zenoh-* ...] [--spoof 5]
+                                      [--last-seconds 10]
 
 For `--seconds` it publishes its own state every 50 ms (and, with `--spoof K`, a well-formed
 state of agent K on agent K's key, as a captured vehicle would try), takes every state the bus
-lets in, and at the end prints one JSON line: {"heard": {id: count}, "rejected": {...}}. It
-ends by itself; a bus that cannot be opened prints {"error": ...} and exits 3."""
+lets in, and at the end prints one JSON line: {"heard": {id: count}, "rejected": {...},
+"heard_last": [the ids heard in the last `--last-seconds`]}. It ends by itself; a bus that
+cannot be opened prints {"error": ...} and exits 3."""
 
 from __future__ import annotations
 
@@ -26,9 +28,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--id", type=int, required=True)
     parser.add_argument("--seconds", type=float, default=8.0)
     parser.add_argument("--spoof", type=int, default=None, metavar="K")
+    parser.add_argument("--last-seconds", type=float, default=1.0, metavar="S")
     add_bus_flags(parser)
     args = parser.parse_args(argv)
     heard: Counter[int] = Counter()
+    last_heard: dict[int, float] = {}
     try:
         bus = Bus(settings_from_args(args), SWARM, args.id, time.monotonic, forget_after_s=5.0)
     except BusConfigError as exc:
@@ -44,9 +48,13 @@ def main(argv: list[str] | None = None) -> int:
                 spoofed = wire.encode_state(state(args.spoof, seq))
                 bus.put_raw(wire.state_key(SWARM, args.spoof), spoofed)
             time.sleep(PUBLISH_EVERY_S)
-            heard.update(msg.id for msg, _ in bus.take_states())
+            for msg, _ in bus.take_states():
+                heard[msg.id] += 1
+                last_heard[msg.id] = time.monotonic()
         rejected = dict(bus.rejected())
-    print(json.dumps({"heard": {str(k): v for k, v in heard.items()}, "rejected": rejected}))
+    recent = sorted(k for k, t in last_heard.items() if end - t <= args.last_seconds)
+    out = {"heard": {str(k): v for k, v in heard.items()}, "rejected": rejected}
+    print(json.dumps({**out, "heard_last": recent}))
     return 0
 
 

@@ -18,13 +18,15 @@ import contextlib
 import json
 import shutil
 import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from agent.faults import Fault, load_faults
 from agent.scenario import Scenario, initial_states
-from tests.support.netlab import Host, NetLab
+from tests.support.netlab import DelayRelay, Host, NetLab
 
 Topology = Literal["peer", "router"]
 
@@ -35,6 +37,10 @@ ROUTER_PORT = 7448
 VEHICLE_PORT = 5760
 """The vehicle's MAVLink UDP port inside its host."""
 SWARM = "lab"
+DIAL_RELAY_PORT = 9000
+"""Agent k dials peer j through a relay of its own on 127.0.0.1:(DIAL_RELAY_PORT + j) when an
+impair_bus with latency names k (so every bus connection of k crosses one of k's relays)."""
+BUS_FAULT_KINDS = frozenset({"cut_bus", "impair_bus", "partition_bus"})
 ROUTER_UP_S = 30.0
 GCS_MARGIN_S = 240.0
 """Wall seconds the GCS gets beyond the scenario's duration (preflight, ending)."""
@@ -107,11 +113,26 @@ class LabSwarm:
     workdir: Path
     speedup: float = 1.0
     agent_args: tuple[str, ...] = ()
+    faults_path: Path | None = None
+    """A fault schedule for the GCS (`--faults`); its bus faults are injected on the lab's links
+    by `tests.support.labfaults`, the GCS's network hook (peer topology only)."""
     gcs: Host | None = None
     vehicles: dict[int, Host] = field(default_factory=dict)
     bus: dict[int, list[str]] = field(default_factory=dict)
     """Each member's --zenoh-* flags, by agent id (0: the GCS)."""
     _logs: dict[str, Path] = field(default_factory=dict)
+    relays: dict[int, list[DelayRelay]] = field(default_factory=dict)
+    """The 0 ms relays on the bus connections of vehicles whose latency a fault changes."""
+
+    def bus_faults(self) -> list[Fault]:
+        if self.faults_path is None:
+            return []
+        faults = load_faults(self.faults_path, self.scenario.swarm.n)
+        return [f for f in faults if f.kind in BUS_FAULT_KINDS]
+
+    def _delayed_by_faults(self) -> set[int]:
+        return {k for f in self.bus_faults() if f.kind == "impair_bus" and f.latency_s
+                for k in f.ids}  # fmt: skip
 
     def build(self) -> None:
         self.gcs = self.lab.add_host("gcs")
@@ -165,6 +186,11 @@ class LabSwarm:
         """Each agent's --zenoh-* flags, by id (0: the GCS); starts the router if there is one."""
         assert self.gcs is not None
         if self.topology == "router":
+            if self.bus_faults():
+                raise ValueError(
+                    "bus faults in the lab need the peer topology: through the router every "
+                    "vehicle's path crosses the ground station's link"
+                )
             router_listen = self._listen(self.gcs, ROUTER_PORT, seed=self.seed)
             with self._log("router") as log:
                 self.gcs.popen_python(
@@ -183,26 +209,59 @@ class LabSwarm:
             k: self._listen(host, BUS_PORT, seed=self.seed * 100 + k)
             for k, host in members.items()
         }
+        relayed = self._delayed_by_faults()
+        if relayed and self.impairment.delayed:
+            raise ValueError("a latency fault in a delayed lab case would cross two relays")
+        for k in sorted(relayed):
+            host = self.vehicles[k]
+            self.relays[k] = [host.delay_inbound(BUS_PORT, 0.0)]
+            listens[k] = f"tcp/127.0.0.1:{BUS_PORT}"
         args = {}
         for k in members:
             args[k] = ["--zenoh-listen", listens[k]]
             # Dial only the lower ids (the GCS, 0, is dialled by all): one link per pair.
             for j, host in members.items():
-                if j < k:
-                    args[k] += ["--zenoh-connect", f"tcp/{host.ip}:{BUS_PORT}"]
+                if j >= k:
+                    continue
+                dial = f"{host.ip}:{BUS_PORT}"
+                if k in relayed and j > 0:  # its own relay on the way to another vehicle
+                    local = f"127.0.0.1:{DIAL_RELAY_PORT + j}"
+                    self.relays[k].append(self.vehicles[k].start_relay(local, dial, 0.0))
+                    dial = local
+                args[k] += ["--zenoh-connect", f"tcp/{dial}"]
         return args
+
+    def write_lab_map(self) -> Path:
+        """What the network hook needs to strike the links (`tests.support.labfaults`)."""
+        path = self.workdir / "lab.json"
+        lab = {
+            "switch": self.lab.switch_netns,
+            "vehicle_ports": {str(k): h.switch_port for k, h in self.vehicles.items()},
+            "relays": {
+                str(k): [{"pid": r.process.pid, "settings": str(r.settings_file)} for r in rs]
+                for k, rs in self.relays.items()
+            },
+        }
+        path.write_text(json.dumps(lab, indent=2) + "\n")
+        return path
 
     def fly(self, timeout_s: float | None = None) -> LabRun:
         """The GCS joins, flies and ends the run; its exit code and summary."""
         assert self.gcs is not None
         out = self.workdir / "gcs"
         before = {k: link_bytes(h) for k, h in self.vehicles.items()}
+        faults: list[str] = []
+        if self.faults_path is not None:
+            faults = ["--faults", str(self.faults_path)]
+            if self.bus_faults():
+                hook = f"{sys.executable} -m tests.support.labfaults --lab {self.write_lab_map()}"
+                faults += ["--network-hook", hook]
         started = time.monotonic()
         with self._log("gcs") as log:
             proc = self.gcs.popen_python(
                 "gcs.cli", "run", str(self.scenario_path), "--seed", str(self.seed),
                 "--join", SWARM, "--out", str(out), "--speedup", str(self.speedup), *self.bus[0],
-                stdout=log, stderr=subprocess.STDOUT,
+                *faults, stdout=log, stderr=subprocess.STDOUT,
             )  # fmt: skip
         limit = timeout_s or self.scenario.duration_s / self.speedup + GCS_MARGIN_S
         code: int | None
