@@ -104,7 +104,7 @@ def test_the_hook_impairs_loss_and_latency_and_refuses_what_it_cannot(
 @pytest.mark.slow
 def test_every_pair_of_peers_hears_again_after_a_cut_near_the_lease_time(lab: NetLab) -> None:
     """A vehicle's bus cut for 10 s (Zenoh's lease): with gossip's autoconnect racing the
-    configured dial, a pair of peers stayed deaf to each other for good (3 of 3 trials)."""
+    configured dial, a pair of peers stayed deaf to each other for good (2 of 2 trials)."""
     hosts = {k: lab.add_host(f"uav{k}") for k in range(1, 6)}
     probes = {}
     for k, host in hosts.items():
