@@ -605,30 +605,3 @@ def test_an_uncertainty_band_gives_way_before_an_obstacle() -> None:
     hard = [replace(t, band=0.0) for t in threats]  # the grown radius priced as a body
     priced = TrackingMpc(params).solve(position, speed, heading, reference, 0.0, hard)
     assert priced.slack_used and priced.max_band_slack == 0.0
-
-
-@pytest.mark.parametrize("solver", ["daqp", "osqp"])
-def test_the_move_change_weight_keeps_a_move_near_the_one_flown(solver: str) -> None:
-    """A demand swung from hard left to hard right: with R_Delta the next move stays nearer
-    the one flown the tick before; with 0 (eq. 15) it is the same as on a fresh controller."""
-    position, speed, heading = np.zeros(2), 5.0, 0.0
-
-    def moves(weight: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-        params = params_for(solver, move_rate_weight=weight)
-        mpc, fresh = TrackingMpc(params), TrackingMpc(params)
-        left, right = GuidanceDemand(1.2, 5.0), GuidanceDemand(-1.2, 5.0)
-        first = mpc.solve(
-            position, speed, heading, reference_trajectory(position, left, params), 1.2, []
-        ).accel
-        swung = reference_trajectory(position, right, params)
-        second = mpc.solve(position, speed, heading, swung, -1.2, []).accel
-        alone = fresh.solve(position, speed, heading, swung, -1.2, []).accel
-        return first, second, alone
-
-    first, second, alone = moves(0.0)
-    np.testing.assert_allclose(second, alone, atol=1e-4)
-    change_without = float(np.linalg.norm(second - first))
-    first_w, second_w, _ = moves(20.0)
-    assert float(np.linalg.norm(second_w - first_w)) < 0.8 * change_without
-    # Still a turn to the right, only a gentler one.
-    assert along_across(second_w, heading)[1] < 0.0

@@ -197,8 +197,6 @@ class TrackingMpc:
         self._var_upper[self._col_delta :] = 1.0
         self._var_upper[self._col_band : self._col_delta] = 0.0  # no band unless a threat has one
         self._previous_z: FloatArray | None = None
-        self._flown: FloatArray | None = None
-        """The move flown last tick (mission frame), for the move-change cost."""
 
     # ----- fixed parts -----
 
@@ -210,11 +208,8 @@ class TrackingMpc:
         h = np.zeros((self._n_var, self._n_var))
         ax = slice(self._col_ax, self._col_ax + self._n_c)
         ay = slice(self._col_ay, self._col_ay + self._n_c)
-        # Move changes: (a_0 - a_flown)^2 + sum (a_i - a_i-1)^2; a_flown enters the linear term.
-        change = np.eye(self._n_c) - np.eye(self._n_c, k=-1)
-        smooth = p.move_rate_weight * change.T @ change
-        h[ax, ax] = 2.0 * (qx * sp.T @ sp + qvx * sv.T @ sv + rx * np.eye(self._n_c) + smooth)
-        h[ay, ay] = 2.0 * (qy * sp.T @ sp + qvy * sv.T @ sv + ry * np.eye(self._n_c) + smooth)
+        h[ax, ax] = 2.0 * (qx * sp.T @ sp + qvx * sv.T @ sv + rx * np.eye(self._n_c))
+        h[ay, ay] = 2.0 * (qy * sp.T @ sp + qvy * sv.T @ sv + ry * np.eye(self._n_c))
         slack = slice(self._col_speed, self._col_delta)
         h[slack, slack] = 2.0 * p.slack_quadratic_weight * np.eye(self._col_delta - self._col_speed)
         if self._exact_min_speed:
@@ -297,7 +292,6 @@ class TrackingMpc:
     def reset(self) -> None:
         """Forget the previous plan (after a pause or a jump in the state)."""
         self._previous_z = None
-        self._flown = None
 
     def _facet_directions(self, speed: float, heading: float, goal_heading: float) -> FloatArray:
         """Min-speed facet normal at steps 1..n_p: from the current heading towards the goal
@@ -351,9 +345,6 @@ class TrackingMpc:
         q[self._col_ay : self._col_ay + n_c] = 2.0 * (
             qy * sp.T @ err_pos[:, 1] + qvy * sv.T @ err_vel[:, 1]
         )
-        if self._flown is not None:
-            q[self._col_ax] -= 2.0 * p.move_rate_weight * self._flown[0]
-            q[self._col_ay] -= 2.0 * p.move_rate_weight * self._flown[1]
         q[self._col_speed : self._col_r1] = p.speed_slack_weight
         q[self._col_r1 : self._col_r2] = p.collision_slack_weight
         q[self._col_r2 : self._col_band] = p.lookahead_slack_weight
@@ -420,7 +411,7 @@ class TrackingMpc:
         pred_pos = free_pos + np.column_stack((sp @ ux, sp @ uy))
         pred_vel = free_vel + np.column_stack((sv @ ux, sv @ uy))
         accel = clip_to_accel_limits(np.array([ux[0], uy[0]]), heading, p, normal_min, normal_max)
-        self._previous_z, self._flown = z, accel
+        self._previous_z = z
         return MpcSolution(
             accel=accel,
             predicted_positions=pred_pos,
@@ -445,7 +436,7 @@ class TrackingMpc:
         """The defined fallback: fly on the previous plan shifted by one move (or hold speed and
         heading without one); flagged FAILED so callers count it."""
         z = self._fallback_z()
-        self._previous_z, self._flown = z, None
+        self._previous_z = z
         accel = np.array([z[self._col_ax], z[self._col_ay]])
         if math.isfinite(heading):
             p = self.params

@@ -66,9 +66,6 @@ class GuidanceParams:
     """Diagonal of Q, tracking weight on (x, y, v_x, v_y) (eq. 15)."""
     r_weights: tuple[float, float] = (1.0, 1.0)
     """Diagonal of R, effort weight on (a_x, a_y) (eq. 15)."""
-    move_rate_weight: float = 0.0
-    """R_Delta: weight on the change of each move from the one before it, the first from the
-    move flown last tick (the paper weighs the moves, not their change; 0 is its eq. 15)."""
     horizon_steps: int = 10
     """Prediction horizon n_p."""
     control_steps: int = 5
@@ -174,7 +171,6 @@ class GuidanceParams:
             "slack_quadratic_weight",
             "ahead_blend_deg",
             "heading_inertia",
-            "move_rate_weight",
             "velocity_lag_s",
             "actuation_delay_s",
             "setpoint_hold_s",
