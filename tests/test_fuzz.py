@@ -129,3 +129,29 @@ def test_a_flying_swarm_survives_a_small_campaign() -> None:
     assert [t.sent for t in report.mavlink.values()] == [COUNT] * 3
     assert set(report.flight.statuses.values()) <= {"guiding", "arrived"}, report.flight
     assert all(code == 0 for code in report.flight.exit_codes.values()), report.flight
+
+
+def test_the_vehicle_shadow_restores_a_rebooted_vehicles_clock_too() -> None:
+    """A reboot mutant restarts a vehicle's clock; the shadow's restore (every 200 mutants) must
+    take the clock back with the rest, or the vehicle's time runs negative (a HOME_POSITION that
+    cannot be packed, counted as a fault of the SITL: 7 in a campaign, none of them the SITL's)."""
+    from agent.mavlink.codec import dialect
+
+    shadow = fuzz.VehicleShadow(2)
+    gcs = MavCodec(255, 190)
+    sysid = shadow.sim.core.vehicles[0].system_id
+
+    def command(number: int, command_id: int, param1: float) -> fuzz.Mutant:
+        msg = dialect.MAVLink_command_long_message(
+            sysid, 1, command_id, 0, param1, 0, 0, 0, 0, 0, 0
+        )
+        return fuzz.Mutant(number, "mavlink", 0, "test", gcs.encode(msg))
+
+    home = dialect.MAV_CMD_GET_HOME_POSITION
+    for k in range(100):  # the physics ticks on between mutants
+        shadow.feed(command(k, home, 0.0))
+    shadow.feed(command(100, dialect.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1.0))
+    for k in range(101, 300):  # past the restore to the state saved before the reboot
+        shadow.feed(command(k, home, 0.0))
+    assert shadow.sim.core.clock_of(0) >= 0.0
+    assert not [bug for bug in shadow.bugs if bug[1] == "fault"], shadow.bugs

@@ -1119,14 +1119,17 @@ class VehicleShadow:
         self._fed = 0
 
     def _save(self) -> tuple[Any, ...]:
-        # The vehicles and the physics; the codecs (and their replay guards) go on as they are.
+        # The vehicles, their clocks (a reboot restarts one) and the physics; the codecs (and
+        # their replay guards) go on as they are.
         c = self.sim.core
-        return copy.deepcopy((c.vehicles, c.state, c.model, c.now_s, c.ticks, c._param_versions))
+        return copy.deepcopy(
+            (c.vehicles, c.state, c.model, c.now_s, c.ticks, c._param_versions, c.booted_s)
+        )
 
     def _restore(self) -> None:
         c = self.sim.core
-        (c.vehicles, c.state, c.model, c.now_s, c.ticks, c._param_versions) = copy.deepcopy(
-            self._flying
+        (c.vehicles, c.state, c.model, c.now_s, c.ticks, c._param_versions, c.booted_s) = (
+            copy.deepcopy(self._flying)
         )
 
     def prime(self, index: int, packets: Sequence[bytes]) -> None:
