@@ -134,8 +134,6 @@ class _Entry:
     """With clock "own": estimated (peer clock -> own clock) offset, least delay included."""
     gate: PositionGate
     """Its track's plausibility: a position beyond what its speed allows is not believed."""
-    brake_mps2: float
-    """The deceleration it stops at once nobody commands it."""
     lost_at: FloatArray | None = None
     """Where it was predicted when it went silent past the drop time."""
 
@@ -222,9 +220,7 @@ class PeerTable:
         if not gated.trusted:
             self.implausible_total += 1
             state = dataclasses.replace(state, x=gated.x, y=gated.y)
-        self._entries[state.id] = _Entry(
-            state, heard_s, measured, offset, gate, self.braking(state.id)
-        )
+        self._entries[state.id] = _Entry(state, heard_s, measured, offset, gate)
 
     def ids(self) -> list[int]:
         """Peers in the topology (heard within the drop time at the last view)."""
@@ -246,8 +242,7 @@ class PeerTable:
                     self.dropped_total += 1
                     # Frozen where it stops: after its last setpoint times out a vehicle's
                     # autopilot brakes and holds it.
-                    entry.brake_mps2 = self.braking(peer_id)  # its vehicle message may be new
-                    entry.lost_at = _stop_point(entry)
+                    entry.lost_at = _stop_point(entry, self.braking(peer_id))
                 lost_ids.append(peer_id)
                 if silence <= LOST_TRACK_S and entry.state.status in MESH_STATUSES:
                     tracks.append(peer_id)
@@ -267,7 +262,7 @@ class PeerTable:
             entry = self._entries[peer_id]
             # Always extrapolate by the age: even a fresh report is up to a tick old, and a
             # late one by its latency too.
-            positions[row] = _predicted(entry, now_s)
+            positions[row] = _predicted(entry, now_s, self.braking(peer_id))
             ages[row] = max(now_s - entry.measured_s, 0.0)
             stale[row] = now_s - entry.heard_s > self.stale_after_s
             speeds[row] = entry.state.speed
@@ -275,7 +270,9 @@ class PeerTable:
         rows: list[tuple[int, FloatArray, float]] = []
         for peer_id in lost_ids:
             entry = self._entries[peer_id]
-            held = entry.lost_at if entry.lost_at is not None else _predicted(entry, now_s)
+            held = entry.lost_at
+            if held is None:  # heard, not in the mission: where it is predicted now
+                held = _predicted(entry, now_s, self.braking(peer_id))
             rows.append((peer_id, held, max(now_s - entry.measured_s, 0.0)))
         lost = np.array([(*xy, age) for _, xy, age in rows], dtype=np.float64).reshape(-1, 3)
         return PeerView(
@@ -285,16 +282,15 @@ class PeerTable:
         )  # fmt: skip
 
 
-def _predicted(entry: _Entry, at_s: float) -> FloatArray:
+def _predicted(entry: _Entry, at_s: float, brake: float) -> FloatArray:
     """The entry's state extrapolated to `at_s` (never backwards): along its velocity for
-    MAX_EXTRAPOLATION_S, then braking at its deceleration to a stop (a vehicle whose setpoints
-    stopped coming flies the last one until its autopilot's timeout, then stops)."""
+    MAX_EXTRAPOLATION_S, then braking at `brake` to a stop (a vehicle whose setpoints stopped
+    coming flies the last one until its autopilot's timeout, then stops)."""
     s = entry.state
     age = max(at_s - entry.measured_s, 0.0)
     flown = min(age, MAX_EXTRAPOLATION_S)
     x, y = s.x + flown * s.vx, s.y + flown * s.vy
     speed = math.hypot(s.vx, s.vy)
-    brake = entry.brake_mps2
     braking = min(age - flown, speed / brake)
     if braking > 0.0:
         distance = speed * braking - 0.5 * brake * braking * braking
@@ -302,7 +298,8 @@ def _predicted(entry: _Entry, at_s: float) -> FloatArray:
     return np.array((x, y))
 
 
-def _stop_point(entry: _Entry) -> FloatArray:
-    """Where the entry's vehicle comes to rest if nobody commands it from its state on."""
+def _stop_point(entry: _Entry, brake: float) -> FloatArray:
+    """Where the entry's vehicle comes to rest, braking at `brake`, if nobody commands it from
+    its state on."""
     speed = math.hypot(entry.state.vx, entry.state.vy)
-    return _predicted(entry, entry.measured_s + MAX_EXTRAPOLATION_S + speed / entry.brake_mps2)
+    return _predicted(entry, entry.measured_s + MAX_EXTRAPOLATION_S + speed / brake, brake)

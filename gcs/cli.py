@@ -350,10 +350,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(result, indent=2))
 
-    try:
-        hook = parse_hook(args.network_hook) if args.network_hook is not None else []
-    except ValueError as exc:
-        raise ConfigError(f"--network-hook: {exc}") from None
+    hook = parse_hook(args.network_hook) if args.network_hook is not None else []
     summary = run_live(
         scenario, args.seed, out_dir, args.speedup,
         status_out=status, attach=attach, autopilot=args.autopilot, extra_sinks=sinks,

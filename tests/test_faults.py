@@ -18,7 +18,6 @@ from agent.bus.wire import StateMessage
 from agent.faults import Fault, load_faults
 from agent.guidance.params import ConfigError
 from agent.peers import (
-    PEER_BRAKE_MPS2,
     PEER_BRAKE_RANGE_MPS2,
     PEER_DROP_S,
     PEER_STALE_S,
@@ -33,12 +32,10 @@ from gcs.live.faults import check_live_faults
 from gcs.sim import simulate
 from tests.support.fleet_sim import HOME, Sim
 from tests.support.scenarios import S1_N3
+from tests.test_sim_knowledge import STOP_X
 
 # --- the schedule ------------------------------------------------------------------------------
 
-STOP_X = 5.0 * PEER_DROP_S + 5.0**2 / (2.0 * PEER_BRAKE_MPS2)
-"""Where a peer last heard at x = 0 flying east at 5 m/s comes to rest: its last setpoint
-flown for the guided timeout, then a stop."""
 
 
 def write(tmp_path: Path, text: str) -> Path:

@@ -23,6 +23,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from agent.faults import Fault
+from agent.guidance.params import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -45,10 +46,14 @@ def fault_json(index: int, fault: Fault) -> str:
 
 
 def parse_hook(command: str) -> list[str]:
-    """The hook's argv from its command line (shell words, no shell run)."""
-    argv = shlex.split(command)
+    """The hook's argv from its command line (shell words, no shell run); ConfigError if it
+    has none."""
+    try:
+        argv = shlex.split(command)
+    except ValueError as exc:  # an unclosed quote
+        raise ConfigError(f"--network-hook: {exc}") from None
     if not argv:
-        raise ValueError("the network hook is an empty command")
+        raise ConfigError("--network-hook: an empty command")
     return argv
 
 

@@ -121,14 +121,18 @@ class LabSwarm:
     bus: dict[int, list[str]] = field(default_factory=dict)
     """Each member's --zenoh-* flags, by agent id (0: the GCS)."""
     _logs: dict[str, Path] = field(default_factory=dict)
+    _bus_faults: list[Fault] | None = None
     relays: dict[int, list[DelayRelay]] = field(default_factory=dict)
     """The 0 ms relays on the bus connections of vehicles whose latency a fault changes."""
 
     def bus_faults(self) -> list[Fault]:
-        if self.faults_path is None:
-            return []
-        faults = load_faults(self.faults_path, self.scenario.swarm.n)
-        return [f for f in faults if f.kind in BUS_FAULT_KINDS]
+        """The schedule's bus faults (the file read once)."""
+        if self._bus_faults is None:
+            faults = () if self.faults_path is None else load_faults(
+                self.faults_path, self.scenario.swarm.n
+            )
+            self._bus_faults = [f for f in faults if f.kind in BUS_FAULT_KINDS]
+        return self._bus_faults
 
     def _delayed_by_faults(self) -> set[int]:
         return {k for f in self.bus_faults() if f.kind == "impair_bus" and f.latency_s
