@@ -6,6 +6,7 @@ with plain datagrams between lab hosts, then in one flight of a swarm on its own
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import time
@@ -31,6 +32,12 @@ PORT = 7447
 @pytest.fixture
 def lab() -> Iterator[NetLab]:
     yield from open_lab()
+
+
+def peers_said(log: str, agent_id: int, what: str) -> set[int]:
+    """The peers an agent's log says fell silent (`what` "silent") or were heard again."""
+    said = re.findall(rf"agent {agent_id}: peer\(s\) \[([0-9, ]+)\] {what}", log)
+    return {int(i) for ids in said for i in ids.split(",")}
 
 
 def delivered(sender: Host, receiver: Host, n: int = 200) -> float:
@@ -185,7 +192,8 @@ def test_bus_faults_live_in_the_lab_leave_the_swarm_whole(lab: NetLab, tmp_path:
     ]  # fmt: skip
     # Each side of the partition lost the other (and vehicle 3 its peers when cut), and heard
     # them again afterwards.
+    # Peers that fall silent on different ticks are said in separate lines.
     agent1, agent3 = run.logs["agent1"], run.logs["agent3"]
-    assert "agent 1: peer(s) [2, 3] silent" in agent1 and "agent 1: peer(s) [2, 3] heard" in agent1
-    assert "agent 3: peer(s) [1] silent" in agent3
-    assert "agent 3: peer(s) [1, 2] silent" in agent3 or "agent 3: peer(s) [2] silent" in agent3
+    assert peers_said(agent1, 1, "silent") == {2, 3}, agent1
+    assert peers_said(agent1, 1, "heard again") == {2, 3}, agent1
+    assert {1, 2} <= peers_said(agent3, 3, "silent"), agent3
