@@ -18,7 +18,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -372,10 +372,43 @@ class Agent:
             )  # fmt: skip
         if px4:
             link.enter_guided(left(), idle)
+        self._wait_for_members(deadline)
         self.status = "ready"
         log.info(
             "agent %d: ready at %.1f m", cfg.agent_id, link.fix.relative_alt_m if link.fix else 0
         )
+
+    def _wait_for_members(self, deadline: float) -> None:
+        """Hover until every other member of the swarm has been heard within the drop time: a
+        peer never heard is in no threat set (in the lab at 30 % loss, pairs whose bus link had
+        not come up flew into each other). A swarm already flying (an agent restarted in flight)
+        is joined at once: a member missing then is the lost-peer logic's. LinkError at the
+        preflight deadline, naming the members not heard."""
+        assert self.spec is not None
+        heard: dict[int, float] = {}
+        said: list[int] | None = None
+        while True:
+            flying = False
+            for state, heard_s in self.bus.take_states():
+                self.peers.update(state, heard_s)
+                heard[state.id] = heard_s
+                flying |= state.status in IN_FLIGHT_STATUSES
+            if flying:
+                return
+            missing = unheard_members(
+                self.spec.members, self.config.agent_id, heard,
+                self.vehicle_time_s() - self.config.peer_drop_s,
+            )  # fmt: skip
+            if not missing:
+                return
+            if missing != said:
+                log.info("agent %d: waiting to hear peer(s) %s", self.config.agent_id, missing)
+                said = missing
+            if self.clock() > deadline:
+                raise LinkError(f"peer(s) {missing} of the swarm not heard in the preflight time")
+            self.link.poll(0.1)
+            self.link.keep_guided()
+            self._idle()
 
     def wait_for_go(self) -> bool:
         """Hold at altitude until go (True) or abort (False, after the abort action), in guided
@@ -678,6 +711,17 @@ class Agent:
             return 1
         finally:
             self.shutdown()
+
+
+IN_FLIGHT_STATUSES = frozenset({"guiding", "arrived", "blocked"})
+"""A peer in one of these has had the go."""
+
+
+def unheard_members(
+    members: Sequence[int], own_id: int, heard_s: Mapping[int, float], since_s: float
+) -> list[int]:
+    """The members (other than `own_id`) not heard since `since_s`, by the times in `heard_s`."""
+    return [k for k in members if k != own_id and heard_s.get(k, -math.inf) < since_s]
 
 
 def _given_or(value: float | None, default: float) -> float:

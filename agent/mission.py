@@ -27,6 +27,9 @@ class MissionSpec:
     origin: frames.GeoPoint
     altitude_m: float
     """Flight altitude above the origin."""
+    members: tuple[int, ...] = ()
+    """The swarm's agent ids (`wire.MissionMessage.members`): whom an agent must hear before it
+    reports ready (empty: no one)."""
 
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> MissionSpec:
@@ -39,6 +42,7 @@ class MissionSpec:
             arrival_radius_m=scenario.arrival_radius_m,
             origin=frames.GeoPoint(lat, lon, alt),
             altitude_m=scenario.geo.altitude_m,
+            members=tuple(range(1, scenario.swarm.n + 1)),
         )
 
     @classmethod
@@ -56,6 +60,7 @@ class MissionSpec:
             arrival_radius_m=msg.arrival_radius_m,
             origin=origin,
             altitude_m=msg.altitude_m,
+            members=msg.members,
         )
 
     def to_wire(self) -> wire.MissionMessage:
@@ -68,4 +73,5 @@ class MissionSpec:
             origin=(o.lat_deg, o.lon_deg, o.alt_m),
             altitude_m=self.altitude_m,
             params=dataclasses.asdict(self.params),
+            members=self.members,
         )

@@ -12,6 +12,7 @@ lab run.
 
     python -m benchmarks.bench_lab                       # everything (about 1.5 h for s1_n10)
     python -m benchmarks.bench_lab --topology peer --case clean "loss 30 %"
+    python -m benchmarks.bench_lab --transport quic      # QUIC, mTLS, states as datagrams
 """
 
 from __future__ import annotations
@@ -27,7 +28,14 @@ from typing import Any
 
 from agent.scenario import LinkOptions, Scenario, load_scenario, scenario_dir
 from gcs.sim import simulate
-from tests.support.labswarm import LAB_CASES, Impairment, LabSwarm, Topology, bus_delay_s
+from tests.support.labswarm import (
+    LAB_CASES,
+    Impairment,
+    LabSwarm,
+    Topology,
+    Transport,
+    bus_delay_s,
+)  # fmt: skip
 from tests.support.netlab import NetLab, lab_unavailable_reason
 
 
@@ -67,6 +75,11 @@ def main(argv: list[str] | None = None) -> int:
         "--case", nargs="+", default=[c.name for c in LAB_CASES],
         help="impairment names: " + ", ".join(c.name for c in LAB_CASES),
     )  # fmt: skip
+    parser.add_argument(
+        "--transport", choices=("tcp", "quic"), default="tcp",
+        help="the bus's links: tcp (plain) or quic (mutual TLS, access control, the states as "
+        "datagrams)",
+    )  # fmt: skip
     parser.add_argument("--out", default=None, help="keep the runs here (default: a temp dir)")
     args = parser.parse_args(argv)
     if (why := lab_unavailable_reason()) is not None:
@@ -85,7 +98,11 @@ def main(argv: list[str] | None = None) -> int:
         f"{'clr [m]':>7} {'coll':>4} {'kB/s out':>8} {'kB/s in':>7} | twin: "
         f"{'outcome':9} {'T [s]':>6} {'sep [m]':>7} {'clr [m]':>7}"
     )
-    print(f"{scenario.name} seed {args.seed} at speed-up {args.speedup:g}; runs in {root}")
+    transport: Transport = args.transport
+    print(
+        f"{scenario.name} seed {args.seed} at speed-up {args.speedup:g} over {transport}; "
+        f"runs in {root}"
+    )
     print(header)
     for topology in args.topology:
         for name in args.case:
@@ -94,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             with NetLab() as lab:
                 swarm = LabSwarm(
                     lab, path, scenario, args.seed, topology, impairment, workdir,
-                    speedup=args.speedup,
+                    speedup=args.speedup, transport=transport,
                 )  # fmt: skip
                 swarm.build()
                 swarm.start()
@@ -104,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
             out_rates = [tx for tx, _ in run.link_bytes_per_s.values()]
             in_rates = [rx for _, rx in run.link_bytes_per_s.values()]
             row = {
-                "topology": topology, "case": name, "exit": run.exit_code,
+                "topology": topology, "transport": transport, "case": name, "exit": run.exit_code,
                 "live": live, "twin": dict(twin),
                 "kBps_out_mean": statistics.fmean(out_rates) / 1e3 if out_rates else None,
                 "kBps_in_mean": statistics.fmean(in_rates) / 1e3 if in_rates else None,

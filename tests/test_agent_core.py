@@ -16,7 +16,7 @@ from agent.cli import CliError, build_parser, config_from_args, main
 from agent.decision import Guidance
 from agent.guidance.params import GuidanceParams
 from agent.guidance.setpoint import SetpointShaper, altitude_hold_climb_rate, state_after_delay
-from agent.loop import OverrideWatch, tick_phase_ms
+from agent.loop import OverrideWatch, tick_phase_ms, unheard_members
 from agent.mavlink.codec import dialect
 from agent.mavlink.link import Heartbeat
 from agent.mavlink.messages import (
@@ -172,6 +172,15 @@ def test_mission_wire_round_trip(spec: MissionSpec) -> None:
     assert again.params == spec.params
     assert np.array_equal(again.mission.obstacles, spec.mission.obstacles)
     assert again.origin == spec.origin and again.altitude_m == spec.altitude_m
+    assert again.members == spec.members == (1, 2, 3)
+
+
+def test_an_agent_waits_for_every_member_heard_within_the_drop_time() -> None:
+    # Agent 2 of (1, 2, 3), now 10 s, drop time 3 s: 1 heard at 8 s counts, 3 at 6 s does not.
+    assert unheard_members((1, 2, 3), 2, {1: 8.0, 3: 6.0}, since_s=7.0) == [3]
+    assert unheard_members((1, 2, 3), 2, {1: 8.0}, since_s=7.0) == [3]
+    assert unheard_members((1, 2, 3), 2, {1: 8.0, 3: 9.5}, since_s=7.0) == []
+    assert unheard_members((), 2, {}, since_s=7.0) == []  # not told the members: no wait
 
 
 def test_guidance_step_flies_towards_target_and_reports_arrival(spec: MissionSpec) -> None:

@@ -1,7 +1,8 @@
 """Who gets onto the bus, across the network lab (issue 13): each member a process in a host of
-its own, mutual TLS with the certificates of `swarm-gcs certs`, peer to peer and through
-`swarm-gcs router`. A member of another CA gets nothing through; a captured vehicle's
-certificate (agent-3) publishing agent 5's state gets its own states through, never agent 5's."""
+its own, mutual TLS with the certificates of `swarm-gcs certs` (over TLS and over QUIC), peer to
+peer and through `swarm-gcs router`. A member of another CA gets nothing through; a captured
+vehicle's certificate (agent-3) publishing agent 5's state gets its own states through, never
+agent 5's."""
 
 from __future__ import annotations
 
@@ -40,9 +41,14 @@ def result(proc: Any) -> dict[str, Any]:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("topology", ["peer", "router"])
+@pytest.mark.parametrize("transport", ["tls", "quic"])
 def test_only_members_get_through_and_only_as_themselves(
-    lab: NetLab, tmp_path: Path, topology: str
+    lab: NetLab, tmp_path: Path, topology: str, transport: str
 ) -> None:
+    # quic: the radio's transport (`tests.support.labswarm`), its states as datagrams.
+    def endpoint(ip: str, port: int) -> str:
+        return f"tls/{ip}:{port}" if transport == "tls" else f"quic/{ip}:{port}?mixed_rel=1"
+
     gcs, uav1, uav3, outsider = (lab.add_host(n) for n in ("gcs", "uav1", "uav3", "outsider"))
     hosts = [h.ip for h in (gcs, uav1, uav3, outsider)]
     ours = make_swarm_certificates(
@@ -52,16 +58,16 @@ def test_only_members_get_through_and_only_as_themselves(
     if topology == "router":
         router = gcs.popen_python(
             "gcs.cli", "router", "--zenoh-config", str(ours["router"]),
-            "--zenoh-listen", f"tls/{gcs.ip}:{ROUTER_PORT}", "--duration", str(PROBE_S + 20),
+            "--zenoh-listen", endpoint(gcs.ip, ROUTER_PORT), "--duration", str(PROBE_S + 20),
             stdout=subprocess.PIPE, text=True,
         )  # fmt: skip
         assert router.stdout is not None and "routing" in router.stdout.readline()
-        via = ["--zenoh-mode", "client", "--zenoh-connect", f"tls/{gcs.ip}:{ROUTER_PORT}"]
+        via = ["--zenoh-mode", "client", "--zenoh-connect", endpoint(gcs.ip, ROUTER_PORT)]
         receiver = probe(uav1, 1, ours["agent-1"], *via)
         dial = via
     else:
-        receiver = probe(uav1, 1, ours["agent-1"], "--zenoh-listen", f"tls/{uav1.ip}:{PORT}")
-        dial = ["--zenoh-connect", f"tls/{uav1.ip}:{PORT}"]
+        receiver = probe(uav1, 1, ours["agent-1"], "--zenoh-listen", endpoint(uav1.ip, PORT))
+        dial = ["--zenoh-connect", endpoint(uav1.ip, PORT)]
     captured = probe(uav3, 3, ours["agent-3"], *dial, spoof=5)
     foreign = probe(outsider, 2, theirs["agent-2"], *dial)
     heard = result(receiver)

@@ -499,7 +499,7 @@ def test_mission_and_command_round_trip() -> None:
     mission = wire.MissionMessage(
         mission_id="s1_n3", target=(500.0, 900.0), obstacles=((480.0, 350.0, 40.0),),
         arrival_radius_m=30.0, origin=(40.85, 14.27, 0.0), altitude_m=20.0,
-        params={"k_target": 0.1},
+        params={"k_target": 0.1}, members=(1, 2, 3),
     )  # fmt: skip
     assert wire.decode_mission(wire.encode_mission(mission)) == mission
     assert _doc(wire.encode_mission(mission))["v"] == wire.SCHEMA_VERSION
@@ -544,9 +544,17 @@ def test_mission_and_command_refusals() -> None:
         {**good, "params": []},
         {**good, "altitude_m": 0.0},
         {**good, "extra": 1},
+        {**good, "members": [1, 1]},
+        {**good, "members": [0]},
+        {**good, "members": [251]},
+        {**good, "members": ["1"]},
+        {**good, "members": 3},
     ):
         with pytest.raises(wire.WireError):
             wire.decode_mission(_raw(bad))
+    # A mission of a GCS from before the members were told waits for no one.
+    del good["members"]
+    assert wire.decode_mission(_raw(good)).members == ()
     with pytest.raises(wire.WireError):
         wire.decode_command(_command("selfdestruct", 0))
     with pytest.raises(wire.WireError):

@@ -62,9 +62,15 @@ class Bus:
             raise BusConfigError(f"cannot open zenoh session: {exc}") from exc
         self._closed = False
         remote = zenoh.Locality.REMOTE  # our own puts are not peers
+        # A state is news only until the next one (5 Hz): best effort, never waiting for a lost
+        # one to be sent again. Over a link with datagrams (quic/...?mixed_rel=1) the states then
+        # travel as QUIC datagrams while missions and commands stay on a reliable stream, so a
+        # lossy radio delays none of them behind a retransmission; over TCP nothing changes.
         self._state_pub = self.session.declare_publisher(
-            wire.state_key(swarm, own_id), express=True
-        )
+            wire.state_key(swarm, own_id), express=True,
+            reliability=zenoh.Reliability.BEST_EFFORT,
+            congestion_control=zenoh.CongestionControl.DROP,
+        )  # fmt: skip
         self._diag_pub = self.session.declare_publisher(wire.diag_key(swarm, own_id))
         self._vehicle_pub = self.session.declare_publisher(wire.vehicle_key(swarm, own_id))
         # Peers' states wait in a ring inside Zenoh (Rust, no GIL) and are decoded by the

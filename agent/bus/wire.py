@@ -283,6 +283,9 @@ class MissionMessage:
     """Flight altitude above the origin."""
     params: Mapping[str, Any] = field(default_factory=dict)
     """GuidanceParams fields (checked by `agent.guidance.params.build_dataclass` on use)."""
+    members: tuple[int, ...] = ()
+    """The swarm's agent ids, in order: an agent is ready only once it hears every other one
+    (empty: not said, as from a GCS before this field; such a mission waits for no one)."""
 
 
 @dataclass(frozen=True)
@@ -837,6 +840,7 @@ def encode_mission(m: MissionMessage) -> bytes:
             "mission_id": m.mission_id, "target": list(m.target),
             "obstacles": [list(o) for o in m.obstacles], "arrival_radius_m": m.arrival_radius_m,
             "origin": list(m.origin), "altitude_m": m.altitude_m, "params": dict(m.params),
+            "members": list(m.members),
         },
     )  # fmt: skip
 
@@ -989,8 +993,9 @@ def decode_vehicle(payload: bytes | bytearray | memoryview) -> VehicleMessage:
 def decode_mission(payload: bytes | bytearray | memoryview) -> MissionMessage:
     f = _Fields(
         _load(payload, "mission"),
-        {"mission_id", "target", "obstacles", "arrival_radius_m", "origin", "altitude_m", "params"},
-    )
+        {"mission_id", "target", "obstacles", "arrival_radius_m", "origin", "altitude_m", "params",
+         "members"},
+    )  # fmt: skip
     target = _point(f.get("target"), "target", 2, MAX_ABS_COORD_M)
     obstacles = []
     for row in f.array("obstacles"):
@@ -1004,6 +1009,10 @@ def decode_mission(payload: bytes | bytearray | memoryview) -> MissionMessage:
     params = f.get("params")
     if not isinstance(params, dict) or len(params) > 128:
         raise WireError("malformed", "'params' must be an object")
+    members = tuple(_int(k, "members", MIN_AGENT_ID, MAX_AGENT_ID)
+                    for k in (f.array("members") if "members" in f.doc else ()))  # fmt: skip
+    if len(set(members)) != len(members):
+        raise WireError("malformed", "'members' lists an agent twice")
     return MissionMessage(
         mission_id=f.string("mission_id"),
         target=(target[0], target[1]),
@@ -1016,6 +1025,7 @@ def decode_mission(payload: bytes | bytearray | memoryview) -> MissionMessage:
         ),
         altitude_m=f.number("altitude_m", 1e-3, MAX_ALT_M),
         params=params,
+        members=members,
     )
 
 

@@ -6,7 +6,8 @@
 For `--seconds` it publishes its own state every 50 ms (and, with `--spoof K`, a well-formed
 state of agent K on agent K's key, as a captured vehicle would try), takes every state the bus
 lets in, and at the end prints one JSON line: {"heard": {id: count}, "rejected": {...},
-"heard_last": [the ids heard in the last `--last-seconds`]}. It ends by itself; a bus that
+"heard_last": [the ids heard in the last `--last-seconds`], "max_gap_s": {id: the longest
+wait between two of its states}, "first_s": {id: when it was first heard, from the start}}. It ends by itself; a bus that
 cannot be opened prints {"error": ...} and exits 3."""
 
 from __future__ import annotations
@@ -33,12 +34,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     heard: Counter[int] = Counter()
     last_heard: dict[int, float] = {}
+    max_gap: dict[int, float] = {}
+    first: dict[int, float] = {}
     try:
         bus = Bus(settings_from_args(args), SWARM, args.id, time.monotonic, forget_after_s=5.0)
     except BusConfigError as exc:
         print(json.dumps({"error": str(exc)}), flush=True)
         return 3
     with bus:
+        began = time.monotonic()
         seq = 0
         end = time.monotonic() + args.seconds
         while time.monotonic() < end:
@@ -50,11 +54,17 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(PUBLISH_EVERY_S)
             for msg, _ in bus.take_states():
                 heard[msg.id] += 1
-                last_heard[msg.id] = time.monotonic()
+                now = time.monotonic()
+                if msg.id in last_heard:
+                    max_gap[msg.id] = max(max_gap.get(msg.id, 0.0), now - last_heard[msg.id])
+                first.setdefault(msg.id, now - began)
+                last_heard[msg.id] = now
         rejected = dict(bus.rejected())
     recent = sorted(k for k, t in last_heard.items() if end - t <= args.last_seconds)
     out = {"heard": {str(k): v for k, v in heard.items()}, "rejected": rejected}
-    print(json.dumps({**out, "heard_last": recent}))
+    gaps = {str(k): round(v, 3) for k, v in max_gap.items()}
+    firsts = {str(k): round(v, 3) for k, v in first.items()}
+    print(json.dumps({**out, "heard_last": recent, "max_gap_s": gaps, "first_s": firsts}))
     return 0
 
 

@@ -10,6 +10,11 @@ every bus listener on the link). Peer to peer, every bus connection between two 
 one relay: +D one way between any two of them. Through the router, the relay sits in front of
 the router's listener, so each client's link gains D and vehicle to vehicle, through the router,
 gains 2 D (the in-process twin is given the same: `bus_delay_s`).
+
+Transports (`Transport`): "tcp", Zenoh over plain TCP; "quic", what a radio link wants: Zenoh
+over QUIC with mutual TLS and the access control of `swarm-gcs certs` (every member, the router
+too, holds its own certificate), mixed reliability (`?mixed_rel=1`: the agents' best-effort
+states go as QUIC datagrams, missions and commands on a reliable stream), relays in UDP mode.
 """
 
 from __future__ import annotations
@@ -24,11 +29,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from agent.bus.access import GCS_MEMBER, ROUTER_MEMBER, agent_member
 from agent.faults import Fault, load_faults
 from agent.scenario import Scenario, initial_states
+from gcs.certs import make_swarm_certificates
 from tests.support.netlab import DelayRelay, Host, NetLab
 
 Topology = Literal["peer", "router"]
+Transport = Literal["tcp", "quic"]
 
 BUS_PORT = 7447
 """Every member's bus listener (each host has its own port space)."""
@@ -124,12 +132,33 @@ class LabSwarm:
     _bus_faults: list[Fault] | None = None
     relays: dict[int, list[DelayRelay]] = field(default_factory=dict)
     """The 0 ms relays on the bus connections of vehicles whose latency a fault changes."""
+    transport: Transport = "tcp"
+    _configs: dict[str, Path] = field(default_factory=dict)
+    """Each member's Zenoh configuration file (certificates, access control) for "quic"."""
+
+    def _endpoint(self, address: str) -> str:
+        """A bus endpoint at HOST:PORT in this lab's transport."""
+        return f"tcp/{address}" if self.transport == "tcp" else f"quic/{address}?mixed_rel=1"
+
+    def _config_args(self, member: str) -> list[str]:
+        if self.transport == "tcp":
+            return []
+        return ["--zenoh-config", str(self._configs[member])]
+
+    def _relay(self, host: Host, listen: str, forward: str, delay_ms: float,
+               jitter_ms: float = 0.0, seed: int = 0) -> DelayRelay:  # fmt: skip
+        # QUIC is UDP: its relay carries datagrams (each delayed on its own, maybe reordered).
+        return host.start_relay(
+            listen, forward, delay_ms, jitter_ms, seed=seed, udp=self.transport == "quic"
+        )
 
     def bus_faults(self) -> list[Fault]:
         """The schedule's bus faults (the file read once)."""
         if self._bus_faults is None:
-            faults = () if self.faults_path is None else load_faults(
-                self.faults_path, self.scenario.swarm.n
+            faults = (
+                ()
+                if self.faults_path is None
+                else load_faults(self.faults_path, self.scenario.swarm.n)
             )
             self._bus_faults = [f for f in faults if f.kind in BUS_FAULT_KINDS]
         return self._bus_faults
@@ -151,9 +180,19 @@ class LabSwarm:
     def _listen(self, host: Host, port: int, seed: int) -> str:
         """The endpoint a bus listener on `host` binds: behind a delay relay when delayed."""
         if not self.impairment.delayed:
-            return f"tcp/{host.ip}:{port}"
-        host.delay_inbound(port, self.impairment.delay_ms, self.impairment.jitter_ms, seed=seed)
-        return f"tcp/127.0.0.1:{port}"
+            return self._endpoint(f"{host.ip}:{port}")
+        delay, jitter = self.impairment.delay_ms, self.impairment.jitter_ms
+        self._relay(host, f"{host.ip}:{port}", f"127.0.0.1:{port}", delay, jitter, seed=seed)
+        return self._endpoint(f"127.0.0.1:{port}")
+
+    def _make_certificates(self) -> None:
+        """One certificate per member, naming every lab address (each member is dialled at its
+        host's address, or at 127.0.0.1 through a relay)."""
+        hosts = [h.ip for h in (self.gcs, *self.vehicles.values()) if h is not None]
+        members = [GCS_MEMBER, ROUTER_MEMBER, *(agent_member(k) for k in self.vehicles)]
+        self._configs = make_swarm_certificates(
+            self.workdir / "pki", members, hosts=[*hosts, "127.0.0.1"], overwrite=True
+        )
 
     def _log(self, name: str) -> Any:
         path = self.workdir / f"{name}.log"
@@ -164,6 +203,8 @@ class LabSwarm:
         """Vehicles, router (if any) and agents; the agents then wait for the mission."""
         assert self.gcs is not None
         self.workdir.mkdir(parents=True, exist_ok=True)
+        if self.transport == "quic":
+            self._make_certificates()
         lat, lon, alt = self.scenario.geo.origin
         starts = initial_states(self.scenario, self.seed)[:, :2]
         for k, host in self.vehicles.items():
@@ -199,30 +240,37 @@ class LabSwarm:
             with self._log("router") as log:
                 self.gcs.popen_python(
                     "gcs.cli", "router", "--zenoh-listen", router_listen,
-                    stdout=log, stderr=subprocess.STDOUT,
+                    *self._config_args(ROUTER_MEMBER), stdout=log, stderr=subprocess.STDOUT,
                 )  # fmt: skip
             # A Zenoh client's session opens only once its router listens.
             self._wait_for("router", "routing the swarm's bus", ROUTER_UP_S)
-            router = f"tcp/{self.gcs.ip}:{ROUTER_PORT}"
-            args = {k: ["--zenoh-mode", "client", "--zenoh-connect", router] for k in self.vehicles}
+            router = self._endpoint(f"{self.gcs.ip}:{ROUTER_PORT}")
+            args = {
+                k: ["--zenoh-mode", "client", "--zenoh-connect", router,
+                    *self._config_args(agent_member(k))]
+                for k in self.vehicles
+            }  # fmt: skip
             # The GCS is on the router's host: it dials the router itself, not its relay.
-            args[0] = ["--zenoh-mode", "client", "--zenoh-connect", router_listen]
+            args[0] = ["--zenoh-mode", "client", "--zenoh-connect", router_listen,
+                       *self._config_args(GCS_MEMBER)]  # fmt: skip
             return args
         members = {0: self.gcs, **self.vehicles}
         listens = {
-            k: self._listen(host, BUS_PORT, seed=self.seed * 100 + k)
-            for k, host in members.items()
+            k: self._listen(host, BUS_PORT, seed=self.seed * 100 + k) for k, host in members.items()
         }
         relayed = self._delayed_by_faults()
         if relayed and self.impairment.delayed:
             raise ValueError("a latency fault in a delayed lab case would cross two relays")
         for k in sorted(relayed):
             host = self.vehicles[k]
-            self.relays[k] = [host.delay_inbound(BUS_PORT, 0.0)]
-            listens[k] = f"tcp/127.0.0.1:{BUS_PORT}"
+            self.relays[k] = [
+                self._relay(host, f"{host.ip}:{BUS_PORT}", f"127.0.0.1:{BUS_PORT}", 0.0)
+            ]
+            listens[k] = self._endpoint(f"127.0.0.1:{BUS_PORT}")
         args = {}
         for k in members:
-            args[k] = ["--zenoh-listen", listens[k]]
+            member = GCS_MEMBER if k == 0 else agent_member(k)
+            args[k] = ["--zenoh-listen", listens[k], *self._config_args(member)]
             # Dial only the lower ids (the GCS, 0, is dialled by all): one link per pair.
             for j, host in members.items():
                 if j >= k:
@@ -230,9 +278,9 @@ class LabSwarm:
                 dial = f"{host.ip}:{BUS_PORT}"
                 if k in relayed and j > 0:  # its own relay on the way to another vehicle
                     local = f"127.0.0.1:{DIAL_RELAY_PORT + j}"
-                    self.relays[k].append(self.vehicles[k].start_relay(local, dial, 0.0))
+                    self.relays[k].append(self._relay(self.vehicles[k], local, dial, 0.0))
                     dial = local
-                args[k] += ["--zenoh-connect", f"tcp/{dial}"]
+                args[k] += ["--zenoh-connect", self._endpoint(dial)]
         return args
 
     def write_lab_map(self) -> Path:
