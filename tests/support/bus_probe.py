@@ -7,8 +7,8 @@ For `--seconds` it publishes its own state every 50 ms (and, with `--spoof K`, a
 state of agent K on agent K's key, as a captured vehicle would try), takes every state the bus
 lets in, and at the end prints one JSON line: {"heard": {id: count}, "rejected": {...},
 "heard_last": [the ids heard in the last `--last-seconds`], "max_gap_s": {id: the longest
-wait between two of its states}, "first_s": {id: when it was first heard, from the start}}. It ends by itself; a bus that
-cannot be opened prints {"error": ...} and exits 3."""
+wait between two of its states}, "first_s": {id: when it was first heard, from the start}}.
+It ends by itself; a bus that cannot be opened prints {"error": ...} and exits 3."""
 
 from __future__ import annotations
 
