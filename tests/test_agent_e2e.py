@@ -24,7 +24,7 @@ from agent.mission import MissionSpec
 from agent.scenario import Scenario
 from gcs.launch import free_port
 from tests.support.hostile import flood
-from tests.support.scenarios import S1_N3
+from tests.support.scenarios import S1_N3, s1_n3_of
 from tests.support.swarm import SwarmRun
 
 pytestmark = pytest.mark.slow
@@ -37,7 +37,8 @@ ALL = {1, 2, 3}
 
 
 def swarm_run(tmp_path: Path, name: str, scenario: Scenario, **options: Any) -> SwarmRun:
-    return SwarmRun(tmp_path, name, scenario, S1_N3, SPEEDUP, **options)
+    mission = S1_N3 if scenario.swarm.n == 3 else s1_n3_of(tmp_path, scenario.swarm.n)
+    return SwarmRun(tmp_path, name, scenario, mission, SPEEDUP, **options)
 
 
 def assert_arrived_safely(run: SwarmRun, ids: set[int]) -> None:
@@ -152,7 +153,7 @@ def test_lone_agent_mission_from_bus_failsafe_and_sigterm_hold(
     commanding until telemetry returns; SIGTERM mid-flight exits cleanly, vehicle holding."""
     alone = replace(s1_n3, swarm=replace(s1_n3.swarm, n=1))
     with swarm_run(tmp_path, "e2e_alone", alone, mission_file=False) as run:
-        mission = wire.encode_mission(MissionSpec.from_scenario(s1_n3).to_wire())
+        mission = wire.encode_mission(MissionSpec.from_scenario(alone).to_wire())
         run.observer.put_raw(wire.mission_key(run.swarm), b"not a mission")
 
         def published_and_ready() -> bool:
@@ -227,8 +228,6 @@ def test_a_pilot_taking_the_vehicle_out_of_guided_is_never_fought(
         run.pump_for(4.0)
         x2, y2, _ = run.watch.positions[1]
         assert math.hypot(x2 - x1, y2 - y1) < 0.5
-        heartbeat = next(
-            m for m in reversed(run.truth[1].received) if m.get_type() == "HEARTBEAT"
-        )
+        heartbeat = next(m for m in reversed(run.truth[1].received) if m.get_type() == "HEARTBEAT")
         assert heartbeat.custom_mode == int(Mode.LOITER)  # still the pilot's mode
         assert run.all_status("overridden")

@@ -47,7 +47,7 @@ from sitl.process import FleetProcess
 from tests.support.fleet import fleet_args
 from tests.support.fleet_sim import Sim
 from tests.support.mavlink import UdpClient
-from tests.support.scenarios import ORIGIN, S1_N3
+from tests.support.scenarios import ORIGIN, S1_N3, s1_n3_of
 from tests.support.swarm import SwarmRun
 
 KEY_A = bytes(range(32))
@@ -581,7 +581,7 @@ def test_signed_agent_flies_its_signed_vehicle_through_preflight(
     agent; the agent arms and takes off over the signed link, and a ground station without the
     key, watching, cannot take the vehicle from it."""
     alone = replace(s1_n3, swarm=replace(s1_n3.swarm, n=1))
-    run = SwarmRun(tmp_path, "signed", alone, S1_N3, 3.0, agent_args=("--wait-go",))
+    run = SwarmRun(tmp_path, "signed", alone, s1_n3_of(tmp_path, 1), 3.0, agent_args=("--wait-go",))
     with run:
         key_file = run.launcher.key_files[1]
         assert stat.S_IMODE(key_file.stat().st_mode) == 0o600

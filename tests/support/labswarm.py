@@ -50,6 +50,16 @@ DIAL_RELAY_PORT = 9000
 impair_bus with latency names k (so every bus connection of k crosses one of k's relays)."""
 BUS_FAULT_KINDS = frozenset({"cut_bus", "impair_bus", "partition_bus"})
 ROUTER_UP_S = 30.0
+LOSSY_LINK_SESSION: dict[str, Any] = {
+    "transport": {
+        "unicast": {"open_timeout": 30_000, "accept_timeout": 30_000},
+        "link": {"tx": {"lease": 30_000}},
+    }
+}
+"""Zenoh session settings for a lossy radio link, in every "quic" member's configuration: a
+handshake across 30 % loss each way takes longer than Zenoh's 10 s open timeout (ten lab hosts
+in a full mesh for 60 s: 20 of 90 pairs heard each other with the defaults, 48 with these), and
+a reliable stream stalled by retransmissions must not outlive the 10 s lease."""
 GCS_MARGIN_S = 240.0
 """Wall seconds the GCS gets beyond the scenario's duration (preflight, ending)."""
 
@@ -98,6 +108,17 @@ class LabRun:
     link_bytes_per_s: dict[int, tuple[float, float]] = field(default_factory=dict)
     """Bytes each vehicle's link carried out and in per wall second over the GCS's run: its
     bus traffic on the wire (Zenoh, TCP and IP headers included; MAVLink stays inside the host)."""
+
+
+def _merged(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    """`base` with `extra`'s leaves written over it, nested sections merged."""
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merged(out[key], value)
+        else:
+            out[key] = value
+    return out
 
 
 def link_bytes(host: Host) -> tuple[int, int]:
@@ -193,6 +214,10 @@ class LabSwarm:
         self._configs = make_swarm_certificates(
             self.workdir / "pki", members, hosts=[*hosts, "127.0.0.1"], overwrite=True
         )
+        for path in self._configs.values():
+            if path.suffix == ".json5":  # written as plain JSON
+                config = json.loads(path.read_text())
+                path.write_text(json.dumps(_merged(config, LOSSY_LINK_SESSION), indent=2) + "\n")
 
     def _log(self, name: str) -> Any:
         path = self.workdir / f"{name}.log"

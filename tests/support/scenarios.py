@@ -4,16 +4,27 @@ default mission origin, and small scenario files written from parameters."""
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from pathlib import Path
 
 from agent import frames
 from agent.scenario import GeoOptions, scenario_dir
 
-__all__ = ["ORIGIN", "S1_N3", "scenario_toml"]
+__all__ = ["ORIGIN", "S1_N3", "s1_n3_of", "scenario_toml"]
 
 S1_N3 = scenario_dir() / "s1_n3.toml"
 """The shipped three-vehicle scenario."""
 ORIGIN = frames.GeoPoint(*GeoOptions().origin)
 """The default geodetic origin of the mission frame (a scenario without `[geo]`)."""
+
+
+def s1_n3_of(directory: Path, n: int) -> Path:
+    """s1_n3's file with `n` vehicles, in `directory`: the mission a lone agent can fly (agents
+    wait to hear every member the mission names)."""
+    text = S1_N3.read_text()
+    assert "[swarm]\nn = 3\n" in text
+    path = directory / f"s1_n{n}.toml"
+    path.write_text(text.replace("[swarm]\nn = 3\n", f"[swarm]\nn = {n}\n"))
+    return path
 
 
 def _vec(v: Sequence[float]) -> str:
