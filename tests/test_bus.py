@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import threading
 import time
 from collections.abc import Iterator
 
@@ -24,6 +25,7 @@ from agent.bus import (
 )
 from agent.bus.session import close_quietly
 from gcs.launch import free_port
+from gcs.router import open_router
 from tests.support.bus import SWARM, exchange, state, wait_until
 from tests.support.hostile import forge_state, schema3_state
 
@@ -233,15 +235,42 @@ def test_client_mode_through_a_listening_node() -> None:
         assert exchange(client, hub, state(2, 0))[0].id == 2
 
 
-@pytest.mark.slow
-def test_client_mode_without_a_router_fails_fast() -> None:
+def test_client_mode_without_a_router_fails_after_its_connect_timeout() -> None:
     began = time.monotonic()
     with pytest.raises(BusConfigError, match="cannot open"):
         Bus(
-            BusSettings(mode="client", connect=(f"tcp/127.0.0.1:{free_port()}",)),
+            BusSettings(
+                mode="client", connect=(f"tcp/127.0.0.1:{free_port()}",),
+                client_connect_timeout_s=2.0,
+            ),
             SWARM, 2, time.monotonic, 5.0,
         )  # fmt: skip
-    assert time.monotonic() - began < 15.0
+    assert 1.5 < time.monotonic() - began < 15.0
+
+
+def test_a_client_started_before_its_router_joins_it_when_it_comes_up() -> None:
+    # Zenoh's own client default gives up at the first failed dial (the lab at 30 % loss: 4
+    # of 10 agents exited so); ours dials again until its connect timeout.
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    sessions: list[zenoh.Session] = []
+    router = threading.Timer(
+        2.0, lambda: sessions.append(open_router(BusSettings(mode="router", listen=(endpoint,))))
+    )
+    router.start()
+    try:
+        began = time.monotonic()
+        settings = BusSettings(mode="client", connect=(endpoint,), client_connect_timeout_s=20.0)
+        with (
+            Bus(settings, SWARM, 2, time.monotonic, 5.0) as client,
+            Bus(dataclasses.replace(settings), SWARM, 3, time.monotonic, 5.0) as other,
+        ):
+            assert time.monotonic() - began > 1.5  # it waited for the router
+            assert exchange(client, other, state(2, 0))[0].id == 2
+    finally:
+        router.join()
+        for session in sessions:
+            close_quietly([], session)
 
 
 def test_a_close_that_times_out_is_logged_not_raised(caplog: pytest.LogCaptureFixture) -> None:

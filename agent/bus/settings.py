@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,6 +14,10 @@ from typing import Any, Literal
 import zenoh
 
 ZenohMode = Literal["peer", "client", "router"]
+CLIENT_CONNECT_TIMEOUT_S = 60.0
+"""Zenoh's client gives up on its router at once if the first dial fails; over a lossy radio
+link the first handshakes are lost (the lab at 30 % loss: 4 of 10 agents exited so), and a
+vehicle's companion computer may boot before the ground station's router."""
 """A member is a peer or a client; only `swarm-gcs router` opens a session as a router."""
 
 
@@ -33,10 +38,15 @@ class BusSettings:
     """Endpoints (peers or a zenohd router) to connect to."""
     config_file: Path | None = None
     """A Zenoh JSON5 configuration file, read first; the fields above then override it."""
+    client_connect_timeout_s: float = CLIENT_CONNECT_TIMEOUT_S
+    """How long a client keeps dialling its router when its session opens (unless the config
+    file says `connect/timeout_ms`)."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client", "router", None):
             raise BusConfigError(f"zenoh mode must be peer, client or router, got {self.mode!r}")
+        if not (math.isfinite(self.client_connect_timeout_s) and self.client_connect_timeout_s > 0):
+            raise BusConfigError("the client's connect timeout must be a positive number of s")
         if self.mode == "client" and not self.connect and self.config_file is None:
             raise BusConfigError("client mode needs --zenoh-connect ENDPOINT (a zenohd router)")
         for endpoint in (*self.listen, *self.connect):
@@ -61,6 +71,11 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
             config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
         if settings.connect:
             config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+        if settings.mode == "client" and config.get_json("connect/timeout_ms") == "null":
+            # Dial again until the timeout, then fail with a clear error (exit_on_failure).
+            timeout_ms = round(settings.client_connect_timeout_s * 1000)
+            config.insert_json5("connect/timeout_ms", str(timeout_ms))
+            config.insert_json5("connect/exit_on_failure", "true")
         if settings.listen or settings.connect:
             config.insert_json5("scouting/multicast/enabled", "false")
             # Nor does anyone gossip others' locators: every link is configured, and gossip's
