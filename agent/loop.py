@@ -400,6 +400,8 @@ class Agent:
                 self.vehicle_time_s() - self.config.peer_drop_s,
             )  # fmt: skip
             if not missing:
+                if said:
+                    log.info("agent %d: heard every member of the swarm", self.config.agent_id)
                 return
             if missing != said:
                 log.info("agent %d: waiting to hear peer(s) %s", self.config.agent_id, missing)

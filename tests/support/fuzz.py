@@ -605,6 +605,10 @@ def _mission_problems(m: wire.MissionMessage, c: _Check) -> None:
     c.real("origin lon", m.origin[1], -180.0, 180.0)
     c.real("origin alt", m.origin[2], -wire.MAX_ALT_M, wire.MAX_ALT_M)
     c.real("altitude_m", m.altitude_m, 1e-3, wire.MAX_ALT_M)
+    if len(m.members) > wire.MAX_LIST or len(set(m.members)) != len(m.members):
+        c.problems.append("members too many or repeated")
+    for k in m.members:
+        c.integer("members", k, wire.MIN_AGENT_ID, wire.MAX_AGENT_ID)
     if not isinstance(m.params, dict) or len(m.params) > 128:
         c.problems.append("params not an object of at most 128")
     else:

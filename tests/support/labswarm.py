@@ -48,6 +48,12 @@ SWARM = "lab"
 DIAL_RELAY_PORT = 9000
 """Agent k dials peer j through a relay of its own on 127.0.0.1:(DIAL_RELAY_PORT + j) when an
 impair_bus with latency names k (so every bus connection of k crosses one of k's relays)."""
+DIALER_PORT_BASE = 7500
+"""On lossy QUIC links every listener takes one dialer only, on (DIALER_PORT_BASE + its id):
+a Zenoh QUIC listener finishes one handshake before the next, so a handshake dragging across
+the loss held back every other (ten hosts in a full mesh, 30 % loss, 60 s: 48 of 90 pairs heard
+each other through one shared listener each, 80 with one listener per dialer; through the
+router, the GCS on a clean link could not open its session in 60 s)."""
 BUS_FAULT_KINDS = frozenset({"cut_bus", "impair_bus", "partition_bus"})
 ROUTER_UP_S = 30.0
 LOSSY_LINK_SESSION: dict[str, Any] = {
@@ -219,6 +225,15 @@ class LabSwarm:
                 config = json.loads(path.read_text())
                 path.write_text(json.dumps(_merged(config, LOSSY_LINK_SESSION), indent=2) + "\n")
 
+    @property
+    def _listener_per_dialer(self) -> bool:
+        """Whether every listener takes one dialer only (`DIALER_PORT_BASE`): lossy QUIC links
+        without delay relays (a relay per listener would be one process per pair)."""
+        return (
+            self.transport == "quic" and self.impairment.loss > 0.0
+            and not self.impairment.delayed and not self._delayed_by_faults()
+        )  # fmt: skip
+
     def _log(self, name: str) -> Any:
         path = self.workdir / f"{name}.log"
         self._logs[name] = path
@@ -262,16 +277,23 @@ class LabSwarm:
                     "vehicle's path crosses the ground station's link"
                 )
             router_listen = self._listen(self.gcs, ROUTER_PORT, seed=self.seed)
+            ports = {k: ROUTER_PORT for k in self.vehicles}
+            if self._listener_per_dialer:
+                ports = {k: DIALER_PORT_BASE + k for k in self.vehicles}
+            listens = [
+                router_listen,
+                *{self._endpoint(f"{self.gcs.ip}:{p}") for p in ports.values()},
+            ]
             with self._log("router") as log:
                 self.gcs.popen_python(
-                    "gcs.cli", "router", "--zenoh-listen", router_listen,
+                    "gcs.cli", "router", *(w for ep in listens for w in ("--zenoh-listen", ep)),
                     *self._config_args(ROUTER_MEMBER), stdout=log, stderr=subprocess.STDOUT,
                 )  # fmt: skip
             # A Zenoh client's session opens only once its router listens.
             self._wait_for("router", "routing the swarm's bus", ROUTER_UP_S)
-            router = self._endpoint(f"{self.gcs.ip}:{ROUTER_PORT}")
             args = {
-                k: ["--zenoh-mode", "client", "--zenoh-connect", router,
+                k: ["--zenoh-mode", "client",
+                    "--zenoh-connect", self._endpoint(f"{self.gcs.ip}:{ports[k]}"),
                     *self._config_args(agent_member(k))]
                 for k in self.vehicles
             }  # fmt: skip
@@ -293,14 +315,23 @@ class LabSwarm:
             ]
             listens[k] = self._endpoint(f"127.0.0.1:{BUS_PORT}")
         args = {}
-        for k in members:
+        per_dialer = self._listener_per_dialer
+        for k, own in members.items():
             member = GCS_MEMBER if k == 0 else agent_member(k)
-            args[k] = ["--zenoh-listen", listens[k], *self._config_args(member)]
+            args[k] = [*self._config_args(member)]
+            if per_dialer:
+                for j in (j for j in members if j > k):
+                    args[k] += [
+                        "--zenoh-listen",
+                        self._endpoint(f"{own.ip}:{DIALER_PORT_BASE + j}"),
+                    ]
+            else:
+                args[k] += ["--zenoh-listen", listens[k]]
             # Dial only the lower ids (the GCS, 0, is dialled by all): one link per pair.
             for j, host in members.items():
                 if j >= k:
                     continue
-                dial = f"{host.ip}:{BUS_PORT}"
+                dial = f"{host.ip}:{DIALER_PORT_BASE + k if per_dialer else BUS_PORT}"
                 if k in relayed and j > 0:  # its own relay on the way to another vehicle
                     local = f"127.0.0.1:{DIAL_RELAY_PORT + j}"
                     self.relays[k].append(self._relay(self.vehicles[k], local, dial, 0.0))
