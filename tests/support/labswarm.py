@@ -59,13 +59,15 @@ ROUTER_UP_S = 30.0
 LOSSY_LINK_SESSION: dict[str, Any] = {
     "transport": {
         "unicast": {"open_timeout": 30_000, "accept_timeout": 30_000},
-        "link": {"tx": {"lease": 30_000}},
+        "link": {"tx": {"lease": 60_000}},
     }
 }
 """Zenoh session settings for a lossy radio link, in every "quic" member's configuration: a
 handshake across 30 % loss each way takes longer than Zenoh's 10 s open timeout (ten lab hosts
 in a full mesh for 60 s: 20 of 90 pairs heard each other with the defaults, 48 with these), and
-a reliable stream stalled by retransmissions must not outlive the 10 s lease."""
+a reliable stream stalled by retransmissions must not outlive the lease (s1_n10 peer to peer,
+30 % loss: with a 30 s lease the GCS's link to one vehicle died in flight and stayed down 15 s,
+the run ended lost_vehicle; with 60 s it arrived)."""
 GCS_MARGIN_S = 240.0
 """Wall seconds the GCS gets beyond the scenario's duration (preflight, ending)."""
 
