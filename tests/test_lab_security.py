@@ -69,7 +69,8 @@ def test_only_members_get_through_and_only_as_themselves(
         receiver = probe(uav1, 1, ours["agent-1"], "--zenoh-listen", endpoint(uav1.ip, PORT))
         dial = ["--zenoh-connect", endpoint(uav1.ip, PORT)]
     captured = probe(uav3, 3, ours["agent-3"], *dial, spoof=5)
-    foreign = probe(outsider, 2, theirs["agent-2"], *dial)
+    # A client refused by the router dials again until its connect timeout.
+    foreign = probe(outsider, 2, theirs["agent-2"], *dial, "--zenoh-connect-timeout", "5")
     heard = result(receiver)
     captured_result, foreign_result = result(captured), result(foreign)
     assert set(heard["heard"]) == {"3"}, heard

@@ -21,7 +21,7 @@ from sitl.process import FleetProcess
 from tests.support.fleet import fleet_args
 from tests.support.fleet_sim import HOME, MASK_VEL_YAWRATE, Sim
 from tests.support.hostile import hostile_message
-from tests.support.scenarios import S1_N3
+from tests.support.scenarios import S1_N3, s1_n3_of
 from tests.support.swarm import SwarmRun
 
 C = dialect
@@ -379,7 +379,7 @@ def test_agent_flies_the_px4_personality_then_sigterm_leaves_it_holding(tmp_path
     speedup = 3.0
     scenario = load_scenario(S1_N3)
     alone = replace(scenario, swarm=replace(scenario.swarm, n=1))
-    with SwarmRun(tmp_path, "px4_e2e", alone, S1_N3, speedup,
+    with SwarmRun(tmp_path, "px4_e2e", alone, s1_n3_of(tmp_path, 1), speedup,
                   fleet_args=("--autopilot", "px4")) as run:  # fmt: skip
         truth = run.truth[1]
 

@@ -4,6 +4,7 @@ control), checked before a session is opened. Explicit endpoints switch multicas
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 from collections.abc import Sequence
@@ -112,6 +113,11 @@ def add_bus_flags(parser: argparse.ArgumentParser, *, with_mode: bool = True) ->
         "--zenoh-listen", action="append", metavar="EP", help="endpoint to listen on (repeatable)"
     )
     parser.add_argument(
+        "--zenoh-connect-timeout", type=float, default=CLIENT_CONNECT_TIMEOUT_S, metavar="S",
+        help="in client mode, how long to keep dialling the router at start before giving up "
+        f"(default {CLIENT_CONNECT_TIMEOUT_S:g} s)",
+    )  # fmt: skip
+    parser.add_argument(
         "--zenoh-config", type=Path, default=None,
         help="Zenoh JSON5 config file, e.g. the member's file from swarm-gcs certs (TLS, access "
         "control); the flags above override it",
@@ -122,10 +128,11 @@ def settings_from_args(args: argparse.Namespace) -> BusSettings:
     """BusSettings from the flags `add_bus_flags` added; BusConfigError if they are refused."""
     if args.zenoh_config is not None and not Path(args.zenoh_config).is_file():
         raise BusConfigError(f"--zenoh-config {args.zenoh_config}: no such file")
-    return settings_from_flags(
+    settings = settings_from_flags(
         getattr(args, "zenoh_mode", "router"), args.zenoh_listen, args.zenoh_connect,
         args.zenoh_config,
     )  # fmt: skip
+    return dataclasses.replace(settings, client_connect_timeout_s=args.zenoh_connect_timeout)
 
 
 def settings_from_flags(

@@ -279,13 +279,12 @@ class LabSwarm:
                     "vehicle's path crosses the ground station's link"
                 )
             router_listen = self._listen(self.gcs, ROUTER_PORT, seed=self.seed)
-            ports = {k: ROUTER_PORT for k in self.vehicles}
+            # Vehicles dial the router's relay (when delayed) or, on lossy QUIC, a port each.
+            dials = {k: f"{self.gcs.ip}:{ROUTER_PORT}" for k in self.vehicles}
+            listens = [router_listen]
             if self._listener_per_dialer:
-                ports = {k: DIALER_PORT_BASE + k for k in self.vehicles}
-            listens = [
-                router_listen,
-                *{self._endpoint(f"{self.gcs.ip}:{p}") for p in ports.values()},
-            ]
+                dials = {k: f"{self.gcs.ip}:{DIALER_PORT_BASE + k}" for k in self.vehicles}
+                listens += [self._endpoint(dial) for dial in dials.values()]
             with self._log("router") as log:
                 self.gcs.popen_python(
                     "gcs.cli", "router", *(w for ep in listens for w in ("--zenoh-listen", ep)),
@@ -295,7 +294,7 @@ class LabSwarm:
             self._wait_for("router", "routing the swarm's bus", ROUTER_UP_S)
             args = {
                 k: ["--zenoh-mode", "client",
-                    "--zenoh-connect", self._endpoint(f"{self.gcs.ip}:{ports[k]}"),
+                    "--zenoh-connect", self._endpoint(dials[k]),
                     *self._config_args(agent_member(k))]
                 for k in self.vehicles
             }  # fmt: skip
