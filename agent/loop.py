@@ -18,7 +18,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -33,7 +33,15 @@ from agent.mavlink.link import Heartbeat, LinkError, MavlinkLink, ShutdownError
 from agent.mavlink.messages import OwnState, own_state
 from agent.mavlink.modes import Autopilot, FlightMode, custom_mode, mode_label
 from agent.mission import MissionSpec
-from agent.peers import PEER_DROP_S, PEER_STALE_S, PeerClock, PeerTable, PeerView
+from agent.peers import (
+    IN_FLIGHT_STATUSES,
+    PEER_DROP_S,
+    PEER_STALE_S,
+    PeerClock,
+    PeerTable,
+    PeerView,
+    unheard_members,
+)  # fmt: skip
 from agent.plausibility import PositionGate
 from agent.vehicle import (
     ARDUCOPTER_PARAMS,
@@ -713,17 +721,6 @@ class Agent:
             return 1
         finally:
             self.shutdown()
-
-
-IN_FLIGHT_STATUSES = frozenset({"guiding", "arrived", "blocked"})
-"""A peer in one of these has had the go."""
-
-
-def unheard_members(
-    members: Sequence[int], own_id: int, heard_s: Mapping[int, float], since_s: float
-) -> list[int]:
-    """The members (other than `own_id`) not heard since `since_s`, by the times in `heard_s`."""
-    return [k for k in members if k != own_id and heard_s.get(k, -math.inf) < since_s]
 
 
 def _given_or(value: float | None, default: float) -> float:

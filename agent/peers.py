@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -81,6 +82,16 @@ MESH_STATUSES: frozenset[str] = frozenset({"ready", "guiding", "arrived", "block
 """Statuses of a peer that flies the mission with the swarm (in its mesh and its arrival).
 Any other (its agent restarting, cut from its autopilot, overridden by a pilot, held after an
 abort) makes it only an obstacle: a static threat where it is predicted."""
+IN_FLIGHT_STATUSES: frozenset[str] = MESH_STATUSES - {"ready"}
+"""A peer in one of these has had the go."""
+
+
+def unheard_members(
+    members: Sequence[int], own_id: int, heard_s: Mapping[int, float], since_s: float
+) -> list[int]:
+    """The members (other than `own_id`) not heard since `since_s`, by the times in `heard_s`:
+    whom an agent waits for before it reports ready."""
+    return [k for k in members if k != own_id and heard_s.get(k, -math.inf) < since_s]
 CLOCK_DRIFT = 1.0e-3
 """Seconds per second the estimated clock offset of a peer may creep up by (1000 ppm: far
 above a crystal's 50 ppm), so the least delay seen follows a drifting clock."""

@@ -16,7 +16,7 @@ from agent.cli import CliError, build_parser, config_from_args, main
 from agent.decision import Guidance
 from agent.guidance.params import GuidanceParams
 from agent.guidance.setpoint import SetpointShaper, altitude_hold_climb_rate, state_after_delay
-from agent.loop import OverrideWatch, tick_phase_ms, unheard_members
+from agent.loop import OverrideWatch, tick_phase_ms
 from agent.mavlink.codec import dialect
 from agent.mavlink.link import Heartbeat
 from agent.mavlink.messages import (
@@ -28,7 +28,7 @@ from agent.mavlink.messages import (
 )
 from agent.mavlink.modes import Autopilot, FlightMode, custom_mode, set_mode_params
 from agent.mission import MissionSpec
-from agent.peers import PeerTable
+from agent.peers import PeerTable, unheard_members
 from agent.scenario import Scenario
 from agent.vehicle import (
     DEFAULT_RESPONSE,

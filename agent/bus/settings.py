@@ -15,11 +15,11 @@ from typing import Any, Literal
 import zenoh
 
 ZenohMode = Literal["peer", "client", "router"]
+"""A member is a peer or a client; only `swarm-gcs router` opens a session as a router."""
 CLIENT_CONNECT_TIMEOUT_S = 60.0
 """Zenoh's client gives up on its router at once if the first dial fails; over a lossy radio
 link the first handshakes are lost (the lab at 30 % loss: 4 of 10 agents exited so), and a
 vehicle's companion computer may boot before the ground station's router."""
-"""A member is a peer or a client; only `swarm-gcs router` opens a session as a router."""
 
 
 class BusConfigError(ValueError):
