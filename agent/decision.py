@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from agent.guidance.mpc import TrackingMpc
 from agent.guidance.route import ObstacleMap, RouteStep, obstacle_map
@@ -24,6 +25,8 @@ from agent.mission import MissionSpec
 from agent.peers import PeerView
 
 log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
 
 PROGRESS_WINDOW_S = 60.0
 """A vehicle on a detour whose way to the target has not shortened by PROGRESS_MIN_M over this
@@ -71,6 +74,20 @@ class Decision:
     vehicle holds where it is."""
 
 
+def safety_bodies(obstacles: FloatArray, peers: PeerView, aircraft_radius_m: float) -> FloatArray:
+    """What the safety layer brakes short of (rows x, y, radius): the obstacles, and every peer
+    not flying the mission (silent, held, down, overridden) as a body of the mission's aircraft
+    radius where it is predicted. The MPC keeps clear of aircraft through a soft constraint,
+    which gives way where a stopped peer and an obstacle squeeze a vehicle between them (a
+    live reboot next to an obstacle: 6.7 m between centres); a stopped peer is as solid as an
+    obstacle, so it is bounded like one. Peers in the mission move, and avoid in turn: the
+    MPC's."""
+    if not peers.lost.shape[0]:
+        return obstacles
+    stopped = np.column_stack((peers.lost[:, :2], np.full(peers.lost.shape[0], aircraft_radius_m)))
+    return np.vstack((obstacles.reshape(-1, 3), stopped))
+
+
 class Guidance:
     """The guidance of one agent over its mission; stateful through its warm-started MPC, its
     setpoint shaper and its watch on progress."""
@@ -102,17 +119,20 @@ class Guidance:
         self._progress.clear()
         self.blocked = False
 
-    def _hold(self, own: Kinematics, arrived: bool, route: RouteStep) -> Decision:
+    def _hold(
+        self, own: Kinematics, peers: PeerView, arrived: bool, route: RouteStep
+    ) -> Decision:
         """Stop where the vehicle is (backing out of an obstacle's buffer if inside it)."""
         self.shaper.reset()
-        hold = self._safe(own, np.zeros(2))
+        hold = self._safe(own, peers, np.zeros(2))
         return Decision(float(hold[0]), float(hold[1]), 0.0, arrived, None, route=route,
                         blocked=True)  # fmt: skip
 
-    def _safe(self, own: Kinematics, setpoint: np.ndarray) -> np.ndarray:
+    def _safe(self, own: Kinematics, peers: PeerView, setpoint: np.ndarray) -> np.ndarray:
+        radius = self.spec.params.aircraft_radius_m
         safe = safe_setpoint(
             np.array([own.x, own.y]), np.array([own.vx, own.vy]), setpoint,
-            self.spec.mission.obstacles, self.spec.params.aircraft_radius_m, self.stopping,
+            safety_bodies(self.spec.mission.obstacles, peers, radius), radius, self.stopping,
         )  # fmt: skip
         self.last_override = safe.overridden
         if safe.overridden:
@@ -172,9 +192,9 @@ class Guidance:
         route = self.world.step_with(positions[0], group.mean(axis=0))
         self._watch_progress(route, int(peers.positions.shape[0]))
         if self.blocked:
-            return self._hold(own, arrived, route)
+            return self._hold(own, peers, arrived, route)
         if self._near_a_lost_peer(own, peers):
-            return dataclasses.replace(self._hold(own, arrived, route), blocked=False)
+            return dataclasses.replace(self._hold(own, peers, arrived, route), blocked=False)
         base = self.shaper.base(np.array([own.vx, own.vy]))
         try:
             result = agent_tick(
@@ -191,7 +211,7 @@ class Guidance:
             self.shaper.reset()
             return Decision(0.0, 0.0, 0.0, arrived, None, route=route)
         shaped = np.array(self.shaper(base, result.solution.accel))
-        ve, vn = (float(v) for v in self._safe(own, shaped))
+        ve, vn = (float(v) for v in self._safe(own, peers, shaped))
         if self.last_override:
             self.shaper.replace(np.array([ve, vn]))
         rate = result.u_heading  # the body turns with the path (eq. 22's u_psi)

@@ -24,6 +24,7 @@ from agent.guidance.safety import (
 )
 from agent.guidance.tick import Mission
 from agent.mission import MissionSpec
+from agent.peers import PeerView
 from agent.scenario import load_scenario
 from agent.vehicle import response_from_params, tuned_for
 from sitl import dynamics
@@ -161,3 +162,28 @@ def test_an_override_is_counted_and_reported() -> None:
     assert decision.v_north < 8.0
     clear = guidance.step(Own(500.0, 300.0, 0.0, 5.0), NO_PEERS)
     assert not clear.safety_override and guidance.safety_overrides == 1
+
+
+def test_a_stopped_peer_is_braked_short_of_like_an_obstacle() -> None:
+    """A peer out of the mission (rebooted, overridden, silent) is a body the safety layer
+    bounds, not only the MPC's soft constraint; a peer flying the mission is the MPC's."""
+    spec = MissionSpec.from_scenario(load_scenario(S1_N3))
+    open_sky = Mission(np.array([500.0, 900.0]), np.zeros((0, 3)))
+    spec = dataclasses.replace(spec, mission=open_sky)
+    # 8 m/s straight at a peer held 12.5 m ahead: 1.5 m beyond both discs and the buffer.
+    own, at = Own(500.0, 103.0, 0.0, 8.0), np.array([[500.0, 115.5]])
+    stopped = dataclasses.replace(
+        NO_PEERS, lost=np.array([[500.0, 115.5, 0.0]]), lost_ids=np.array([2], dtype=np.int64)
+    )
+    decision = Guidance(1, spec).step(own, stopped)
+    assert decision.safety_override
+    _, bound = obstacle_bounds(
+        np.array([own.x, own.y]), np.array([own.vx, own.vy]), np.array([[*at[0], RADIUS]]),
+        RADIUS, StoppingModel.from_params(spec.params),
+    )  # fmt: skip
+    assert decision.v_north <= float(bound[0]) + 1e-6 < 8.0
+    flying = PeerView(
+        np.array([2], dtype=np.int64), at, np.array([5.0]), np.array([math.pi / 2]),
+        np.zeros(1, dtype=bool),
+    )  # fmt: skip
+    assert not Guidance(1, spec).step(own, flying).safety_override

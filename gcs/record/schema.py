@@ -58,7 +58,9 @@ tick time (ms), slack used, fallback flown and the obstacle safety layer's overr
 threats constrained, visible neighbours and missed deadlines so far (counts). The in-process
 simulator records `active_constraints` and `safety_override` (the rest is in its frames)."""
 
-SAFETY_OVERRIDE_EVENT = "safety layer overrides the MPC: braking short of an obstacle"
+SAFETY_OVERRIDE_EVENT = (
+    "safety layer overrides the MPC: braking short of an obstacle or a stopped peer"
+)
 """The event recorded when a vehicle's safety layer starts replacing its MPC's setpoints."""
 
 VEHICLES_PATH = "world/uav"
