@@ -521,7 +521,7 @@ class Agent:
                 log.warning("agent %d: telemetry back, still in guided mode; resuming",
                             cfg.agent_id)  # fmt: skip
                 self.status = "guiding"
-                self.guidance.shaper.reset()
+                self.guidance.restart()
                 next_tick_ms = None
             now_ms = fix.time_boot_ms
             if next_tick_ms is None or now_ms < next_tick_ms - 10 * period_ms:

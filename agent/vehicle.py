@@ -124,23 +124,35 @@ def field_gain_scale(lag_s: float) -> float:
     return 1.0 / (1.0 + max(lag_s, 0.0) / FIELD_TIME_S)
 
 
+def threat_distance_m(params: GuidanceParams, response: VelocityResponse) -> float:
+    """Edge-to-edge distance from which two such vehicles meeting head-on at the cruise speed
+    can both still stop: they close for one tick and the velocity lag before their braking
+    bites, then shed the closing speed braking both at the vehicle's acceleration. Stock
+    ArduCopter (0.7 s, 2.5 m/s^2) at 5 m/s: 19 m, beyond the paper's d_safety of 15 m, from
+    which two such vehicles crossing at speed met on slack (issue 11: s2_n10 seed 3, 3.5 m
+    between centres, slack from 22 m, the soft aircraft constraint too late)."""
+    closing = 2.0 * params.cruise_speed_mps
+    answer_s = response.lag_s + params.sample_period_s
+    return closing * answer_s + closing * closing / (4.0 * response.accel_limit_mps2)
+
+
 def tuned_for(params: GuidanceParams, response: VelocityResponse) -> GuidanceParams:
     """The guidance's vehicle model made the vehicle's: the MPC predicts its velocity loop
     (first-order, `lag_s`) and plans no harder acceleration, along or across the path, nor a
     higher speed than the vehicle flies; the field's gains are scaled to the lag
-    (`field_gain_scale`). The mission's own bounds stay where they are tighter; the cruise
-    speed is kept (a vehicle slower than the mission's cruise is the mission's problem, not
-    something to hide here)."""
+    (`field_gain_scale`); its heading inertia holds to its last demand, not to its lagging
+    heading (`GuidanceParams.heading_inertia_reference`); bodies become threats from where it
+    can still stop (`threat_distance_m`). The mission's own bounds stay where they are
+    tighter; the cruise speed is kept (a vehicle slower than the mission's cruise is the
+    mission's problem, not something to hide here)."""
     accel = response.accel_limit_mps2
     scale = field_gain_scale(response.lag_s)
     return dataclasses.replace(
         params,
         k_repulsive=params.k_repulsive * scale,
         k_attractive=params.k_attractive * scale,
-        # A lagging vehicle's loop already smooths its turns; the heading inertia on top of the
-        # scaled field slowed its reaction to neighbours below what its late response needs
-        # (issue 11: UAV contacts on the SITL vehicle at every c tried, 0.15 to 1).
-        heading_inertia=params.heading_inertia if response.lag_s <= 0.0 else 0.0,
+        heading_inertia_reference="demand",
+        safety_distance_m=max(params.safety_distance_m, threat_distance_m(params, response)),
         velocity_lag_s=response.lag_s,
         accel_tangential_max_mps2=min(params.accel_tangential_max_mps2, accel),
         accel_tangential_min_mps2=max(params.accel_tangential_min_mps2, -accel),

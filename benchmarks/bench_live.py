@@ -57,7 +57,17 @@ def line(label: str, row: dict[str, Any]) -> str:
         f"  min sep {num('min_separation_m', '5.1f')} m"
         f"  min clearance {num('min_obstacle_clearance_m', '5.2f')} m"
         f"  d_mean final {num('d_mean_final_m', '5.1f')} m  slack ticks {row['qp_slack_ticks']}"
+        f"  {smoothness(row)}"
     )
+
+
+def smoothness(row: dict[str, Any]) -> str:
+    """Issue 11's figures of the run: u_psi sign changes per vehicle-minute, flown turn rate."""
+    block = row.get("smoothness") or {}
+    changes, rms = block.get("u_psi_sign_changes_per_min"), block.get("turn_rate_rms_rps")
+    if changes is None or rms is None:
+        return "u_psi sc/min -  turn rms -"
+    return f"u_psi sc/min {changes:.1f}  turn rms {rms:.2f} rad/s"
 
 
 def main() -> None:

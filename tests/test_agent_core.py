@@ -321,6 +321,8 @@ def test_vehicle_response_from_the_autopilots_parameters_tunes_the_guidance() ->
     assert params.k_repulsive == pytest.approx(base.k_repulsive / 2.0)  # 0.7 s lag: half gains
     assert params.k_attractive == pytest.approx(base.k_attractive / 2.0)
     assert field_gain_scale(0.0) == 1.0 and field_gain_scale(1.4) == pytest.approx(1.0 / 3.0)
+    # Its heading lags its plan: the heading inertia stays, held to the last demand.
+    assert (params.heading_inertia, params.heading_inertia_reference) == (1.0, "demand")
     # A lean limit below the shaping's acceleration caps what the vehicle makes.
     steep = response_from_params(
         False,

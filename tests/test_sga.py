@@ -323,6 +323,18 @@ def test_inertia_keeps_a_balanced_field_on_the_own_heading() -> None:
     assert abs(float(wrap_angle(demand.heading - 0.4))) < math.radians(1.0)
 
 
+def test_a_lagging_vehicles_inertia_holds_to_its_last_demand_not_its_heading() -> None:
+    """A balanced field with the vehicle still pointing 0.4 rad off its last demand (0.0): with
+    h_i the own heading the demand would go back to 0.4; held to the last demand it stays."""
+    d = _formed_mesh_neighbour()
+    demand = guidance_demand(ORIGIN, 0.4, polar(d, 0.0)[None], FAR_EAST, SMOOTH, 0.0)
+    assert abs(float(wrap_angle(demand.heading))) < math.radians(1.0)
+    # A field stronger than c (a neighbour close ahead pushes west) turns it from its last
+    # demand (2 rad) more than halfway towards the field.
+    pushed = guidance_demand(ORIGIN, 0.0, polar(0.2 * d, 0.0)[None], FAR_EAST, SMOOTH, 2.0)
+    assert abs(float(wrap_angle(pushed.heading - math.pi))) < 0.5 * (math.pi - 2.0)
+
+
 @PROPERTY
 @given(
     heading=angle,

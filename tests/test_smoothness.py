@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from agent.bus import wire
-from agent.scenario import load_scenario, scenario_dir
+from agent.scenario import load_scenario, on_sitl_vehicle, scenario_dir
 from gcs.cli import main
 from gcs.figures import avoiding_series, plot_controls
 from gcs.live import AgentProcesses, DiagLog, LiveRun, MavlinkWatch
@@ -202,6 +202,26 @@ def test_ten_vehicles_fly_without_command_chatter() -> None:
     )
     rough = simulate(paper, 0).summary["smoothness"]["u_psi_sign_changes_per_min"]
     assert rough is not None and rough > 3.0 * smooth["u_psi_sign_changes_per_min"]
+
+
+@pytest.mark.slow
+def test_ten_lagging_vehicles_fly_without_command_chatter() -> None:
+    """The same on the SITL's ArduCopter (the live chain's 0.2 s delay, compensated), where the
+    heading inertia holds to the last demand (`heading_inertia_reference`): the first 60 s of
+    s1_n10 seed 0 measured 3.1 sign changes per vehicle-minute with it, 7.6 with the paper's
+    eq. 8 (about 10 over whole 10-vehicle runs)."""
+    scenario = load_scenario(scenario_dir() / "s1_n10.toml")
+    short = on_sitl_vehicle(dataclasses.replace(scenario, duration_s=60.0), 0.2,
+                            compensate_delay=True)  # fmt: skip
+    smooth = simulate(short, 0).summary["smoothness"]
+    assert smooth["u_psi_sign_changes_per_min"] is not None
+    assert smooth["u_psi_sign_changes_per_min"] <= 4.0, smooth
+    assert smooth["turn_rate_rms_rps"] is not None and smooth["turn_rate_rms_rps"] <= 0.35, smooth
+    paper = dataclasses.replace(
+        short, params=dataclasses.replace(short.params, heading_inertia=0.0)
+    )
+    rough = simulate(paper, 0).summary["smoothness"]["u_psi_sign_changes_per_min"]
+    assert rough is not None and rough > 2.0 * smooth["u_psi_sign_changes_per_min"]
 
 
 def test_a_run_that_ended_before_its_first_tick_has_no_smoothness_to_report() -> None:

@@ -91,6 +91,13 @@ class GuidanceParams:
     small remainder swings from tick to tick (turn-rate command bang-banging at its limits);
     with c the demand stays on the heading there and turns with the field elsewhere, a bounded
     move of the demand for a small move of the inputs. 0 is the paper's eq. 8."""
+    heading_inertia_reference: Literal["heading", "demand"] = "heading"
+    """The h_i that c weighs: "heading", the own heading; "demand", the heading this vehicle's
+    guidance demanded one tick before (a low-pass on the field's direction, with no loop
+    through the vehicle). A vehicle that follows its setpoints with a lag lags in heading
+    too; c times its heading held each demand back on where it still pointed, turning it later
+    still (UAV contacts on the SITL vehicle at every c tried), so `agent.vehicle.tuned_for`
+    takes "demand" for it."""
     turn_radius_min_m: float = 0.0
     """Minimum turn radius r_i of eq. 20; 0 disables it (a multicopter can turn in place)."""
     speed_polygon_sides: int = 8

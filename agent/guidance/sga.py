@@ -83,8 +83,11 @@ def guidance_demand(
     neighbour_positions: FloatArray,
     target: FloatArray,
     params: GuidanceParams,
+    inertia_heading: float | None = None,
 ) -> GuidanceDemand:
-    """Eqs. 5-9 for one vehicle given its visible neighbours' positions (K, 2), K may be 0."""
+    """Eqs. 5-9 for one vehicle given its visible neighbours' positions (K, 2), K may be 0.
+    `inertia_heading`: the h_i of the heading inertia (params.heading_inertia_reference);
+    None: the own heading."""
     neighbour_positions = np.asarray(neighbour_positions, dtype=np.float64).reshape(-1, 2)
     gamma = neighbour_field(own_position, neighbour_positions, params)
     ahead = ahead_weight(
@@ -95,7 +98,8 @@ def guidance_demand(
     target_term = params.k_target * unit(target - own_position, np.zeros(2))
     direction = swarm_term + target_term  # Gamma_i, eq. 7
     # Eq. 8 on Gamma_i + c h_i: continuous where Gamma_i nearly cancels (params.heading_inertia).
-    direction = direction + params.heading_inertia * heading_vector(own_heading)
+    held = own_heading if inertia_heading is None else inertia_heading
+    direction = direction + params.heading_inertia * heading_vector(held)
     if np.linalg.norm(direction) > 1e-9:
         heading = float(np.arctan2(direction[1], direction[0]))
     else:

@@ -64,6 +64,7 @@ def agent_tick(
     waypoint: FloatArray | None = None,
     ages: FloatArray | None = None,
     lost: FloatArray | None = None,
+    previous_demand: float | None = None,
 ) -> TickResult:
     """Guidance of the vehicle at row `own_row` of what it knows.
 
@@ -76,7 +77,9 @@ def agent_tick(
     the target (the paper's target term). `ages` (N,): seconds since each row's state was
     measured (the own row's is not read; None: all fresh), grown into the aircraft threats;
     `lost`: (G, 3) rows (x, y, age) of peers gone silent, static threats only (never
-    neighbours of the field).
+    neighbours of the field). `previous_demand`: the heading this vehicle's guidance demanded
+    the tick before (None: none since it started or held), what the heading inertia holds to
+    where params.heading_inertia_reference is "demand".
     """
     params = mpc.params
     if topology is None:
@@ -105,7 +108,8 @@ def agent_tick(
         # On a detour the target term must be able to turn the vehicle round (out of a U, back
         # along a wall): the heading inertia, which holds a formed mesh's cruise, is off.
         goal, field_params = waypoint, dataclasses.replace(params, heading_inertia=0.0)
-    demand = guidance_demand(own_position, heading, ahead[neighbours], goal, field_params)
+    held = previous_demand if params.heading_inertia_reference == "demand" else None
+    demand = guidance_demand(own_position, heading, ahead[neighbours], goal, field_params, held)
     reference = reference_trajectory(own_position, demand, params)
 
     others = np.arange(positions.shape[0]) != own_row
