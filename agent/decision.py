@@ -10,11 +10,12 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.guidance.geometry import heading_vector
 from agent.guidance.mpc import TrackingMpc
 from agent.guidance.route import ObstacleMap, RouteStep, obstacle_map
 from agent.guidance.saa import swarm_topology
@@ -74,18 +75,33 @@ class Decision:
     vehicle holds where it is."""
 
 
-def safety_bodies(obstacles: FloatArray, peers: PeerView, aircraft_radius_m: float) -> FloatArray:
-    """What the safety layer brakes short of (rows x, y, radius): the obstacles, and every peer
-    not flying the mission (silent, held, down, overridden) as a body of the mission's aircraft
-    radius where it is predicted. The MPC keeps clear of aircraft through a soft constraint,
-    which gives way where a stopped peer and an obstacle squeeze a vehicle between them (a
-    live reboot next to an obstacle: 6.7 m between centres); a stopped peer is as solid as an
-    obstacle, so it is bounded like one. Peers in the mission move, and avoid in turn: the
-    MPC's."""
-    if not peers.lost.shape[0]:
-        return obstacles
+class SafetyBodies(NamedTuple):
+    """What the safety layer brakes short of, rows aligned (see `agent.guidance.safety`)."""
+
+    bodies: FloatArray
+    """(K, 3) x, y, radius."""
+    peer_velocities: FloatArray
+    """(K, 2) the velocity of each peer flying the mission; NaN for the still bodies."""
+
+
+def safety_bodies(obstacles: FloatArray, peers: PeerView, aircraft_radius_m: float) -> SafetyBodies:
+    """The obstacles; every peer not flying the mission (silent, held, down, overridden) as a
+    still body of the mission's aircraft radius where it is predicted; every peer flying it as
+    a moving one, which shares the braking (`agent.guidance.safety.obstacle_bounds`).
+
+    The MPC keeps clear of aircraft through a soft constraint, and it gave way twice: where a
+    stopped peer and an obstacle squeezed a vehicle between them (a live reboot next to an
+    obstacle: 6.7 m between centres), and where two vehicles that follow their setpoints late
+    (ArduCopter's 0.7 s) turned into each other faster than a 2 s plan could undo (issue 11:
+    3.5 m). So the layer bounds aircraft as it bounds obstacles."""
+    obstacles = obstacles.reshape(-1, 3)
     stopped = np.column_stack((peers.lost[:, :2], np.full(peers.lost.shape[0], aircraft_radius_m)))
-    return np.vstack((obstacles.reshape(-1, 3), stopped))
+    flying = np.column_stack(
+        (peers.positions.reshape(-1, 2), np.full(peers.positions.shape[0], aircraft_radius_m))
+    )
+    still = np.full((obstacles.shape[0] + stopped.shape[0], 2), np.nan)
+    velocities = np.vstack((still, peers.speeds[:, None] * heading_vector(peers.headings)))
+    return SafetyBodies(np.vstack((obstacles, stopped, flying)), velocities)
 
 
 class Guidance:
@@ -106,6 +122,9 @@ class Guidance:
         self.safety_overrides = 0
         self.last_override = False
         self.blocked = False
+        self.last_demand: float | None = None
+        """The heading the last tick demanded (None after a stop): the heading inertia's h_i
+        on a lagging vehicle (`GuidanceParams.heading_inertia_reference`)."""
         self.holding_for: tuple[int, ...] = ()
         """Lost peers, near when lost, for whom this vehicle holds (none: it flies)."""
         self._progress: deque[float] = deque(
@@ -123,16 +142,22 @@ class Guidance:
         self, own: Kinematics, peers: PeerView, arrived: bool, route: RouteStep
     ) -> Decision:
         """Stop where the vehicle is (backing out of an obstacle's buffer if inside it)."""
-        self.shaper.reset()
+        self.restart()
         hold = self._safe(own, peers, np.zeros(2))
         return Decision(float(hold[0]), float(hold[1]), 0.0, arrived, None, route=route,
                         blocked=True)  # fmt: skip
 
+    def restart(self) -> None:
+        """Plan afresh from the measured state: after a stop, a hold or a gap in commanding."""
+        self.shaper.reset()
+        self.last_demand = None
+
     def _safe(self, own: Kinematics, peers: PeerView, setpoint: np.ndarray) -> np.ndarray:
         radius = self.spec.params.aircraft_radius_m
+        bodies = safety_bodies(self.spec.mission.obstacles, peers, radius)
         safe = safe_setpoint(
-            np.array([own.x, own.y]), np.array([own.vx, own.vy]), setpoint,
-            safety_bodies(self.spec.mission.obstacles, peers, radius), radius, self.stopping,
+            np.array([own.x, own.y]), np.array([own.vx, own.vy]), setpoint, bodies.bodies,
+            radius, self.stopping, bodies.peer_velocities,
         )  # fmt: skip
         self.last_override = safe.overridden
         if safe.overridden:
@@ -202,14 +227,16 @@ class Guidance:
                 topology=topology, setpoint_velocity=base,
                 waypoint=None if route.direct else route.waypoint,
                 ages=np.concatenate([[0.0], peers.ages]), lost=peers.lost,
+                previous_demand=self.last_demand,
             )  # fmt: skip
         except Exception:
             # The MPC has its own fallback for an infeasible QP; this is for anything else.
             # A multicopter is safest stopped: its own controller then holds it.
             self.tick_errors += 1
             log.exception("agent %d: guidance tick failed; commanding a stop", self.agent_id)
-            self.shaper.reset()
+            self.restart()
             return Decision(0.0, 0.0, 0.0, arrived, None, route=route)
+        self.last_demand = result.demand.heading
         shaped = np.array(self.shaper(base, result.solution.accel))
         ve, vn = (float(v) for v in self._safe(own, peers, shaped))
         if self.last_override:
@@ -217,7 +244,7 @@ class Guidance:
         rate = result.u_heading  # the body turns with the path (eq. 22's u_psi)
         if not all(math.isfinite(v) for v in (ve, vn, rate)):
             self.tick_errors += 1
-            self.shaper.reset()
+            self.restart()
             return Decision(0.0, 0.0, 0.0, arrived, result)
         ids = np.concatenate([[self.agent_id], peers.ids])
         neighbours = tuple(int(ids[r]) for r in result.visible_neighbours)

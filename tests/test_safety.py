@@ -26,7 +26,7 @@ from agent.guidance.tick import Mission
 from agent.mission import MissionSpec
 from agent.peers import PeerView
 from agent.scenario import load_scenario
-from agent.vehicle import response_from_params, tuned_for
+from agent.vehicle import DEFAULT_RESPONSE, response_from_params, tuned_for
 from sitl import dynamics
 from sitl.params import ARDUPILOT, ParamStore
 from tests.support.decisions import NO_PEERS, Own
@@ -182,8 +182,38 @@ def test_a_stopped_peer_is_braked_short_of_like_an_obstacle() -> None:
         RADIUS, StoppingModel.from_params(spec.params),
     )  # fmt: skip
     assert decision.v_north <= float(bound[0]) + 1e-6 < 8.0
-    flying = PeerView(
-        np.array([2], dtype=np.int64), at, np.array([5.0]), np.array([math.pi / 2]),
+    # A peer at the same place flying the mission along with it, as fast: nothing closes.
+    along = PeerView(
+        np.array([2], dtype=np.int64), at, np.array([8.0]), np.array([math.pi / 2]),
         np.zeros(1, dtype=bool),
     )  # fmt: skip
-    assert not Guidance(1, spec).step(own, flying).safety_override
+    assert not Guidance(1, spec).step(own, along).safety_override
+
+
+def test_two_vehicles_closing_on_each_other_share_the_braking() -> None:
+    """A peer flying the mission shares the braking: their closing speed is held to one from
+    which both stop short, each taking half the change; the MPC's soft aircraft constraint
+    alone let two lagging vehicles turning into each other meet (issue 11, 3.5 m apart)."""
+    spec = MissionSpec.from_scenario(load_scenario(S1_N3))
+    open_sky = Mission(np.array([500.0, 900.0]), np.zeros((0, 3)))
+    # Vehicles that answer late (stock ArduCopter), 25 m apart, head-on at the cruise speed.
+    params = tuned_for(spec.params, DEFAULT_RESPONSE)
+    spec = dataclasses.replace(spec, mission=open_sky, params=params)
+    model = StoppingModel.from_params(params)
+    own, at = Own(500.0, 100.0, 0.0, 5.0), np.array([[500.0, 125.0]])
+    head_on = PeerView(
+        np.array([2], dtype=np.int64), at, np.array([5.0]), np.array([-math.pi / 2]),
+        np.zeros(1, dtype=bool),
+    )  # fmt: skip
+    decision = Guidance(1, spec).step(own, head_on)
+    assert decision.safety_override
+    # The bound the layer drew; a still body at the peer's place would have allowed more.
+    _, (bound,) = obstacle_bounds(
+        np.array([own.x, own.y]), np.array([own.vx, own.vy]), np.array([[*at[0], RADIUS]]),
+        RADIUS, model, np.array([[0.0, -5.0]]),
+    )  # fmt: skip
+    _, (still,) = obstacle_bounds(
+        np.array([own.x, own.y]), np.array([own.vx, own.vy]), np.array([[*at[0], RADIUS]]),
+        RADIUS, model,
+    )  # fmt: skip
+    assert decision.v_north <= bound + 1e-6 < still

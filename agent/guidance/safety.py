@@ -14,6 +14,7 @@ two-dimensional projection onto half-planes); it differs only when a bound is me
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from itertools import combinations
@@ -99,15 +100,31 @@ def obstacle_bounds(
     obstacles: FloatArray,
     aircraft_radius_m: float,
     model: StoppingModel,
+    peer_velocities: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
-    """Half-planes normal . w <= bound on the setpoint w, one per obstacle: (K, 2), (K,).
-    The normal points from the vehicle to the obstacle's centre."""
+    """Half-planes normal . w <= bound on the setpoint w, one per body (rows x, y, radius):
+    (K, 2), (K,). The normal points from the vehicle to the body's centre.
+
+    `peer_velocities` (K, 2), NaN rows for still bodies (None: all still): a row with a
+    velocity is a peer that runs this same law, and the two share the braking. Their closing
+    speed is held to the one from which both, braking at once, stop short of each other; each
+    takes half of the change of closing speed that needs (as reciprocal collision avoidance
+    splits it), so two vehicles closing head-on at 8 m/s each slow to half the limit, and a
+    peer flying along at the vehicle's own velocity asks for nothing, however close."""
     offset = obstacles[:, :2] - position[None, :]
     distance = np.linalg.norm(offset, axis=1)
     normals = offset / np.maximum(distance, 1e-9)[:, None]
     clearance = distance - obstacles[:, 2] - aircraft_radius_m - SAFETY_BUFFER_M
-    left = model.clearance_after_answer(clearance, normals @ velocity)
+    own = normals @ velocity
+    left = model.clearance_after_answer(clearance, own)
     bounds = np.array([model.closing_speed_limit(float(c)) for c in left])
+    if peer_velocities is not None:
+        moving = np.flatnonzero(np.isfinite(peer_velocities[:, 0]))
+        theirs = np.einsum("ki,ki->k", normals[moving], peer_velocities[moving])
+        pair = dataclasses.replace(model, brake_mps2=2.0 * model.brake_mps2)
+        left = pair.clearance_after_answer(clearance[moving], own[moving] - theirs)
+        limit = np.array([pair.closing_speed_limit(float(c)) for c in left])
+        bounds[moving] = 0.5 * (limit + own[moving] + theirs)
     return normals, bounds
 
 
@@ -139,13 +156,17 @@ def safe_setpoint(
     obstacles: FloatArray,
     aircraft_radius_m: float,
     model: StoppingModel,
+    peer_velocities: FloatArray | None = None,
 ) -> SafeSetpoint:
     """The setpoint nearest `setpoint` (2,) from which the vehicle at `position` flying
-    `velocity` can stop short of every obstacle (rows x, y, radius)."""
+    `velocity` can stop short of every body (rows x, y, radius; peers flying, with their
+    velocities, as in `obstacle_bounds`)."""
     setpoint = np.asarray(setpoint, dtype=np.float64)
     if obstacles.shape[0] == 0:
         return SafeSetpoint(setpoint, False, -1)
-    normals, bounds = obstacle_bounds(position, velocity, obstacles, aircraft_radius_m, model)
+    normals, bounds = obstacle_bounds(
+        position, velocity, obstacles, aircraft_radius_m, model, peer_velocities
+    )
     excess = normals @ setpoint - bounds
     if float(excess.max()) <= _FEASIBLE_TOL:
         return SafeSetpoint(setpoint, False, -1)

@@ -59,7 +59,7 @@ threats constrained, visible neighbours and missed deadlines so far (counts). Th
 simulator records `active_constraints` and `safety_override` (the rest is in its frames)."""
 
 SAFETY_OVERRIDE_EVENT = (
-    "safety layer overrides the MPC: braking short of an obstacle or a stopped peer"
+    "safety layer overrides the MPC: braking short of an obstacle or a peer"
 )
 """The event recorded when a vehicle's safety layer starts replacing its MPC's setpoints."""
 
