@@ -124,6 +124,14 @@ def field_gain_scale(lag_s: float) -> float:
     return 1.0 / (1.0 + max(lag_s, 0.0) / FIELD_TIME_S)
 
 
+LAGGING_INERTIA_SHARE = 0.25
+"""The share of the heading inertia c a lagging vehicle keeps. On it the inertia's low-pass adds
+to the velocity loop's lag, and the full c held vehicles on their course round the far side of
+obstacles (SITL-vehicle campaign, 50 runs, median time to the ideal vehicle's: c = 1, 1.05-1.16
+per scenario, 7 runs over 1.25; 0.5, 8 over; 0, 1 over but 9-10 u_psi sign changes per
+vehicle-minute on ten vehicles); see the README."""
+
+
 def threat_distance_m(params: GuidanceParams, response: VelocityResponse) -> float:
     """Edge-to-edge distance from which two such vehicles meeting head-on at the cruise speed
     can both still stop: they close for one tick and the velocity lag before their braking
@@ -140,18 +148,20 @@ def tuned_for(params: GuidanceParams, response: VelocityResponse) -> GuidancePar
     """The guidance's vehicle model made the vehicle's: the MPC predicts its velocity loop
     (first-order, `lag_s`) and plans no harder acceleration, along or across the path, nor a
     higher speed than the vehicle flies; the field's gains are scaled to the lag
-    (`field_gain_scale`); its heading inertia holds to its last demand, not to its lagging
-    heading (`GuidanceParams.heading_inertia_reference`); bodies become threats from where it
-    can still stop (`threat_distance_m`). The mission's own bounds stay where they are
-    tighter; the cruise speed is kept (a vehicle slower than the mission's cruise is the
-    mission's problem, not something to hide here)."""
+    (`field_gain_scale`); its heading inertia is cut (`LAGGING_INERTIA_SHARE`) and held to its
+    last demand, not to its lagging heading (`GuidanceParams.heading_inertia_reference`); bodies
+    become threats from where it can still stop (`threat_distance_m`). The mission's own bounds
+    stay where they are tighter; the cruise speed is kept (a vehicle slower than the mission's
+    cruise is the mission's problem, not something to hide here)."""
     accel = response.accel_limit_mps2
     scale = field_gain_scale(response.lag_s)
+    lagging = response.lag_s > 0.0
     return dataclasses.replace(
         params,
         k_repulsive=params.k_repulsive * scale,
         k_attractive=params.k_attractive * scale,
-        heading_inertia_reference="demand",
+        heading_inertia=params.heading_inertia * (LAGGING_INERTIA_SHARE if lagging else 1.0),
+        heading_inertia_reference="demand" if lagging else params.heading_inertia_reference,
         safety_distance_m=max(params.safety_distance_m, threat_distance_m(params, response)),
         velocity_lag_s=response.lag_s,
         accel_tangential_max_mps2=min(params.accel_tangential_max_mps2, accel),

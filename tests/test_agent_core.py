@@ -32,6 +32,7 @@ from agent.peers import PeerTable, unheard_members
 from agent.scenario import Scenario
 from agent.vehicle import (
     DEFAULT_RESPONSE,
+    LAGGING_INERTIA_SHARE,
     TRACKING_LAG_S,
     field_gain_scale,
     response_from_params,
@@ -321,8 +322,9 @@ def test_vehicle_response_from_the_autopilots_parameters_tunes_the_guidance() ->
     assert params.k_repulsive == pytest.approx(base.k_repulsive / 2.0)  # 0.7 s lag: half gains
     assert params.k_attractive == pytest.approx(base.k_attractive / 2.0)
     assert field_gain_scale(0.0) == 1.0 and field_gain_scale(1.4) == pytest.approx(1.0 / 3.0)
-    # Its heading lags its plan: the heading inertia stays, held to the last demand.
-    assert (params.heading_inertia, params.heading_inertia_reference) == (1.0, "demand")
+    # Its heading lags its plan: a share of the heading inertia stays, held to the last demand.
+    assert params.heading_inertia == pytest.approx(base.heading_inertia * LAGGING_INERTIA_SHARE)
+    assert params.heading_inertia_reference == "demand"
     # A lean limit below the shaping's acceleration caps what the vehicle makes.
     steep = response_from_params(
         False,
