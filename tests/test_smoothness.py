@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from agent.bus import wire
-from agent.scenario import load_scenario, on_sitl_vehicle, scenario_dir
+from agent.scenario import Scenario, load_scenario, on_sitl_vehicle, scenario_dir
 from gcs.cli import main
 from gcs.figures import avoiding_series, plot_controls
 from gcs.live import AgentProcesses, DiagLog, LiveRun, MavlinkWatch
@@ -193,15 +193,8 @@ def test_ten_vehicles_fly_without_command_chatter() -> None:
     seed 0, the mesh forming and then flying, on the ideal vehicle."""
     scenario = load_scenario(scenario_dir() / "s1_n10.toml")
     short = dataclasses.replace(scenario, duration_s=60.0)
-    smooth = simulate(short, 0).summary["smoothness"]
-    assert smooth["u_psi_sign_changes_per_min"] is not None
-    assert smooth["u_psi_sign_changes_per_min"] <= 8.0, smooth
-    assert smooth["turn_rate_rms_rps"] is not None and smooth["turn_rate_rms_rps"] <= 0.35, smooth
-    paper = dataclasses.replace(
-        short, params=dataclasses.replace(short.params, heading_inertia=0.0)
-    )
-    rough = simulate(paper, 0).summary["smoothness"]["u_psi_sign_changes_per_min"]
-    assert rough is not None and rough > 3.0 * smooth["u_psi_sign_changes_per_min"]
+    smooth, rough = _chatter_with_and_without_inertia(short)
+    assert rough > 3.0 * smooth
 
 
 @pytest.mark.slow
@@ -212,17 +205,27 @@ def test_ten_lagging_vehicles_fly_without_command_chatter() -> None:
     eq. 8 (the first minute alone tells them apart less: 6.1 against 7.6)."""
     scenario = load_scenario(scenario_dir() / "s1_n10.toml")
     lagging = on_sitl_vehicle(scenario, 0.2, compensate_delay=True)
-    flown = simulate(lagging, 0).summary
-    assert flown["arrived"], flown
+    smooth, rough = _chatter_with_and_without_inertia(lagging, must_arrive=True)
+    assert rough > 1.5 * smooth
+
+
+def _chatter_with_and_without_inertia(
+    scenario: Scenario, must_arrive: bool = False
+) -> tuple[float, float]:
+    """u_psi sign changes per vehicle-minute of seed 0 flown as shipped, held to issue 11's bars
+    (<= 8, flown turn rate <= 0.35 rad/s RMS), and flown with the paper's eq. 8 (c = 0)."""
+    flown = simulate(scenario, 0).summary
+    assert flown["arrived"] or not must_arrive, flown
     smooth = flown["smoothness"]
     assert smooth["u_psi_sign_changes_per_min"] is not None
     assert smooth["u_psi_sign_changes_per_min"] <= 8.0, smooth
     assert smooth["turn_rate_rms_rps"] is not None and smooth["turn_rate_rms_rps"] <= 0.35, smooth
     paper = dataclasses.replace(
-        lagging, params=dataclasses.replace(lagging.params, heading_inertia=0.0)
+        scenario, params=dataclasses.replace(scenario.params, heading_inertia=0.0)
     )
     rough = simulate(paper, 0).summary["smoothness"]["u_psi_sign_changes_per_min"]
-    assert rough is not None and rough > 1.5 * smooth["u_psi_sign_changes_per_min"]
+    assert rough is not None
+    return float(smooth["u_psi_sign_changes_per_min"]), float(rough)
 
 
 def test_a_run_that_ended_before_its_first_tick_has_no_smoothness_to_report() -> None:

@@ -116,16 +116,23 @@ def obstacle_bounds(
     normals = offset / np.maximum(distance, 1e-9)[:, None]
     clearance = distance - obstacles[:, 2] - aircraft_radius_m - SAFETY_BUFFER_M
     own = normals @ velocity
-    left = model.clearance_after_answer(clearance, own)
-    bounds = np.array([model.closing_speed_limit(float(c)) for c in left])
-    if peer_velocities is not None:
-        moving = np.flatnonzero(np.isfinite(peer_velocities[:, 0]))
+    if peer_velocities is None:
+        peer_velocities = np.full((obstacles.shape[0], 2), np.nan)
+    moving = np.isfinite(peer_velocities[:, 0])
+    still = ~moving
+    bounds = np.empty(obstacles.shape[0])
+    bounds[still] = _speed_limits(model, model.clearance_after_answer(clearance[still], own[still]))
+    if moving.any():
         theirs = np.einsum("ki,ki->k", normals[moving], peer_velocities[moving])
         pair = dataclasses.replace(model, brake_mps2=2.0 * model.brake_mps2)
         left = pair.clearance_after_answer(clearance[moving], own[moving] - theirs)
-        limit = np.array([pair.closing_speed_limit(float(c)) for c in left])
-        bounds[moving] = 0.5 * (limit + own[moving] + theirs)
+        bounds[moving] = 0.5 * (_speed_limits(pair, left) + own[moving] + theirs)
     return normals, bounds
+
+
+def _speed_limits(model: StoppingModel, clearances: FloatArray) -> FloatArray:
+    """`StoppingModel.closing_speed_limit` of each clearance."""
+    return np.array([model.closing_speed_limit(float(c)) for c in clearances], dtype=np.float64)
 
 
 def nearest_in_halfplanes(point: FloatArray, normals: FloatArray, bounds: FloatArray) -> FloatArray:
