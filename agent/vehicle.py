@@ -45,8 +45,9 @@ class VehicleLimits:
 
 GRAVITY_MPS2 = 9.80665
 TRACKING_LAG_S = 0.2
-"""How far a multicopter's airframe (attitude, sensing) trails its velocity loop's target: fitted
-to ArduCopter 4.7's recorded step responses (tests/test_sitl_step_response.py)."""
+"""How far a multicopter's airframe (attitude, sensing) trails its velocity loop's target, in the
+MPC's first-order model: the built-in SITL's attitude lag, fitted with its drag to ArduCopter
+4.7's recorded step responses (`sitl.dynamics`, tests/test_sitl_step_response.py)."""
 
 
 @dataclass(frozen=True)

@@ -255,9 +255,8 @@ class FleetCore:
         """Put any vehicle whose state stopped being finite back on the ground at home, so one
         broken vehicle cannot poison the shared arrays (it is counted as a fault)."""
         rows = np.column_stack(
-            (new.horizontal, new.alt, new.climb, new.yaw, new.yaw_rate, new.accel,
-             new.target_vel, new.target_accel)
-        )  # fmt: skip
+            (new.horizontal, new.alt, new.climb, new.yaw, new.yaw_rate, *new.pairs())
+        )
         bad = ~np.isfinite(rows).all(axis=1)
         for i in np.flatnonzero(bad):
             self.faults[int(i)] += 1
@@ -265,7 +264,8 @@ class FleetCore:
             new.horizontal[i] = (0.0, 0.0, 0.0, math.pi / 2.0)
             new.alt[i] = new.climb[i] = new.yaw_rate[i] = 0.0
             new.yaw[i] = math.pi / 2.0
-            new.accel[i] = new.target_vel[i] = new.target_accel[i] = 0.0
+        if bad.any():
+            new.settle(bad, self.model.drag_per_s)
         return new
 
 

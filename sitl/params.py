@@ -6,9 +6,11 @@ PX4's MPC_XY_VEL_MAX in m/s, COM_OF_LOSS_T in s, MIS_TAKEOFF_ALT in m), so a cli
 against it reads and sets them unchanged; the model's own knobs carry the SIM_ prefix and SI
 units (degrees where the name says DEG) in both. The horizontal velocity loop is set by each
 autopilot's own parameters with that autopilot's defaults: ArduCopter's WPNAV_ACCEL, PSC_JERK_XY,
-ANGLE_MAX and WPNAV_SPEED (the loop fitted to the real firmware's responses); PX4's
-MPC_ACC_HOR_MAX, MPC_JERK_MAX, MPC_TILTMAX_AIR and MPC_XY_VEL_MAX (modelled with the same loop,
-not measured).
+ANGLE_MAX, WPNAV_SPEED and its cascade's PSC_POSXY_P and PSC_VELXY_P/I/D (the loop fitted to the
+real firmware's responses); PX4's MPC_ACC_HOR_MAX, MPC_JERK_MAX, MPC_TILTMAX_AIR and
+MPC_XY_VEL_MAX (modelled with the same loop and ArduCopter's cascade gains, not measured: PX4's
+own MPC_XY_VEL_*_ACC gains are not modelled). The airframe's drag and
+attitude lag are the model's (SIM_DRAG, SIM_TAU_ATT).
 A set outside the range, non-finite, or breaking a cross-check is refused: the value stays and
 PARAM_VALUE echoes it, which is how the protocol says no.
 """
@@ -57,6 +59,9 @@ class ParamTable:
     lean_max: Knob
     climb_max: Knob
     descent_max: Knob
+    cascade: tuple[Knob, Knob, Knob, Knob] | None
+    """Where the loop's gains are set (position P, velocity P, I, D); None: not settable, the
+    model flies ArduCopter's defaults."""
     bytewise_integers: bool = False
     """How integer parameters travel in PARAM_VALUE / PARAM_SET's float field: PX4 copies the
     int32's bytes (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE); False sends every value as
@@ -79,8 +84,9 @@ def _sim_specs(gains: Gains) -> tuple[ParamSpec, ...]:
         ParamSpec(
             "SIM_YAW_DEG", math.degrees(gains.yaw_rate_max_rps), 1, 720, "max yaw rate, deg/s"
         ),
-        ParamSpec("SIM_TAU_TRK", gains.tau_track_s, 0.01, 2, "airframe behind its velocity "
-                  "target, s"),
+        ParamSpec("SIM_TAU_ATT", gains.tau_attitude_s, 0.01, 2, "airframe's acceleration "
+                  "behind its demand (attitude, thrust), s"),
+        ParamSpec("SIM_DRAG", gains.drag_per_s, 0, 5, "linear rotor drag, 1/s"),
         ParamSpec("SIM_TAU_ALT", gains.tau_alt_s, 0.05, 10, "altitude loop time constant, s"),
         ParamSpec("SIM_TAU_CLMB", gains.tau_climb_s, 0.05, 10, "climb-rate lag, s"),
         ParamSpec("SIM_TAU_YAW", gains.tau_yaw_s, 0.05, 10, "yaw loop time constant, s"),
@@ -104,6 +110,10 @@ def _ardupilot(gains: Gains) -> ParamTable:
             "horizontal acceleration of guided and auto flight, cm/s/s",
         ),
         ParamSpec("PSC_JERK_XY", gains.jerk_max_mps3, 1, 20, "horizontal jerk, m/s/s/s"),
+        ParamSpec("PSC_POSXY_P", gains.pos_p_per_s, 0.5, 2, "position error to velocity, 1/s"),
+        ParamSpec("PSC_VELXY_P", gains.vel_p_per_s, 0.1, 6, "velocity loop P, 1/s"),
+        ParamSpec("PSC_VELXY_I", gains.vel_i_per_s2, 0.02, 1, "velocity loop I, 1/s/s"),
+        ParamSpec("PSC_VELXY_D", gains.vel_d, 0, 1, "velocity loop D"),
         ParamSpec(
             "ANGLE_MAX",
             round(math.degrees(gains.lean_max_rad) * 100),
@@ -123,6 +133,8 @@ def _ardupilot(gains: Gains) -> ParamTable:
         Knob("WPNAV_SPEED", 0.01), Knob("WPNAV_ACCEL", 0.01), Knob("PSC_JERK_XY"),
         Knob("ANGLE_MAX", math.radians(0.01)), Knob("WPNAV_SPEED_UP", 0.01),
         Knob("WPNAV_SPEED_DN", 0.01),
+        cascade=(Knob("PSC_POSXY_P"), Knob("PSC_VELXY_P"), Knob("PSC_VELXY_I"),
+                 Knob("PSC_VELXY_D")),
     )  # fmt: skip
 
 
@@ -156,7 +168,7 @@ def _px4(gains: Gains) -> ParamTable:
         specs + _sim_specs(gains), "MAV_SYS_ID",
         Knob("MPC_XY_VEL_MAX"), Knob("MPC_ACC_HOR_MAX"), Knob("MPC_JERK_MAX"),
         Knob("MPC_TILTMAX_AIR", math.radians(1.0)), Knob("MPC_Z_VEL_MAX_UP"),
-        Knob("MPC_Z_VEL_MAX_DN"), bytewise_integers=True,
+        Knob("MPC_Z_VEL_MAX_DN"), cascade=None, bytewise_integers=True,
     )  # fmt: skip
 
 
@@ -281,12 +293,21 @@ def _limits_from(table: ParamTable, v: Mapping[str, float]) -> VehicleLimits:
     )
 
 
+def _cascade_from(table: ParamTable, v: Mapping[str, float]) -> dict[str, float]:
+    if table.cascade is None:
+        return {}
+    names = ("pos_p_per_s", "vel_p_per_s", "vel_i_per_s2", "vel_d")
+    return {name: _si(knob, v) for name, knob in zip(names, table.cascade, strict=True)}
+
+
 def _gains_from(table: ParamTable, v: Mapping[str, float]) -> Gains:
     return Gains(
         accel_max_mps2=_si(table.accel_max, v),
         jerk_max_mps3=_si(table.jerk_max, v),
         lean_max_rad=_si(table.lean_max, v),
-        tau_track_s=v["SIM_TAU_TRK"],
+        **_cascade_from(table, v),
+        drag_per_s=v["SIM_DRAG"],
+        tau_attitude_s=v["SIM_TAU_ATT"],
         tau_alt_s=v["SIM_TAU_ALT"],
         tau_climb_s=v["SIM_TAU_CLMB"],
         tau_yaw_s=v["SIM_TAU_YAW"],

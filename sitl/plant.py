@@ -115,7 +115,7 @@ class SetpointFleet:
         self.state.horizontal[:] = states
         self.state.alt[:] = altitude_m
         self.state.yaw[:] = states[:, 3]
-        self.state.target_vel[:] = velocity_of(states)
+        self.state.settle(slice(None), self.model.drag_per_s)
         self.commands = dynamics.FleetCommands.hold(n)
         self.commands.motors_on[:] = True
         self.commands.alt_target[:] = altitude_m

@@ -82,24 +82,13 @@ def sitl_rise_times(overrides: dict[str, float], phases: list[Phase]) -> list[tu
     return times
 
 
-LEAN_LIMITED = pytest.param(
-    "step_wpnav_accel1000_psc_jerk_xy20.txt",
-    marks=pytest.mark.xfail(
-        strict=True,
-        reason="WPNAV_ACCEL 1000 asks for more than the 30 deg lean gives (5.7 m/s^2): the "
-        "firmware then creeps to 90 % in 2.3 s where the model's lean-capped airframe gets there "
-        "in 1.6 s (63 % still within 15 %); not modelled",
-    ),
-)
-
-
 @pytest.mark.parametrize(
     "name",
     [
         "step_stock.txt",
         "step_wpnav_accel500.txt",
         "step_wpnav_accel500_psc_jerk_xy20.txt",
-        LEAN_LIMITED,
+        "step_wpnav_accel1000_psc_jerk_xy20.txt",
     ],
 )
 def test_sitl_velocity_steps_rise_like_the_real_firmware(name: str) -> None:
@@ -117,3 +106,14 @@ def test_a_ground_station_changing_the_parameters_changes_the_flight() -> None:
     stock = sitl_rise_times({}, phases)[0]
     brisk = sitl_rise_times({"WPNAV_ACCEL": 500.0, "PSC_JERK_XY": 20.0}, phases)[0]
     assert brisk[0] < 0.7 * stock[0] and brisk[1] < 0.7 * stock[1]
+
+
+def test_the_cascade_gains_and_the_drag_are_the_ground_stations_to_change_too() -> None:
+    """The last tenth of a step is the integrator learning the drag: a weaker PSC_VELXY_I
+    creeps to 90 % later, and an airframe without drag (SIM_DRAG 0) gets there sooner."""
+    phases = recorded_phases("step_stock.txt")[:1]
+    stock = sitl_rise_times({}, phases)[0]
+    weak_integrator = sitl_rise_times({"PSC_VELXY_I": 0.2}, phases)[0]
+    no_drag = sitl_rise_times({"SIM_DRAG": 0.0}, phases)[0]
+    assert weak_integrator[1] > 1.1 * stock[1]
+    assert no_drag[1] < 0.95 * stock[1]

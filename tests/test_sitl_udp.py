@@ -341,7 +341,7 @@ def test_fuzz_then_still_flies() -> None:
                 client.command(sysid, dialect.MAV_CMD_DO_SET_MODE, (1, 0))  # STABILIZE
                 client.command(sysid, dialect.MAV_CMD_COMPONENT_ARM_DISARM, (0, 21196))
                 defaults = {b"WPNAV_SPEED": 1000, b"GUID_TIMEOUT": 3, b"PSC_JERK_XY": 5.0}
-                for name, value in {**defaults, b"SIM_TAU_TRK": 0.2}.items():
+                for name, value in {**defaults, b"SIM_TAU_ATT": 0.2}.items():
                     client.send(dialect.MAVLink_param_set_message(sysid, 1, name, value, 9))
                 client.wait_type("GLOBAL_POSITION_INT", 20.0, lambda m: m.relative_alt <= 0)
                 _fly_to(client, sysid, 4.0)

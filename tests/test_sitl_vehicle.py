@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cmath
 import math
 from collections.abc import Iterator
 
@@ -86,7 +87,7 @@ def test_guided_velocity_stops_three_seconds_after_last_setpoint(sim: Sim) -> No
     sim.run(1.0)  # braking, at no more than WPNAV_ACCEL over the at most 1.1 s since
     accel = sim.core.model.gains(0).accel_max_mps2
     assert 4.0 - accel * 1.1 < sim.snap().speed < 4.0
-    sim.run(3.5)  # the stop from 4 m/s settles like the step did
+    sim.run(5.5)  # the integrator unwinds the drag it had learnt: within 0.1 m/s by 6.2 s
     assert sim.snap().speed < 0.1
     assert sim.core.vehicles[0].counters["guided_timeouts"] == 1
     assert sim.core.vehicles[0].mode == Mode.GUIDED
@@ -107,8 +108,8 @@ def test_body_frame_velocity_is_rotated_by_yaw(sim: Sim) -> None:
     sim.setpoint(MASK_VEL_YAW, vx=0.0, vy=0.0, yaw=math.pi / 2)  # face east
     sim.run(4.0)
     assert sim.last("ATTITUDE").yaw == pytest.approx(math.pi / 2, abs=0.02)
-    # Forward at 2 m/s, streamed for the 4 s a 2 m/s step takes to settle (0.1 %).
-    sim.stream(MASK_VEL_YAWRATE, 4.0, frame=dialect.MAV_FRAME_BODY_NED, vx=2.0)
+    # Forward at 2 m/s, streamed for the 7.2 s a 2 m/s step takes to settle within 1 %.
+    sim.stream(MASK_VEL_YAWRATE, 8.0, frame=dialect.MAV_FRAME_BODY_NED, vx=2.0)
     lp = sim.last("LOCAL_POSITION_NED")
     assert lp.vy == pytest.approx(2.0, abs=0.02) and abs(lp.vx) < 0.02  # forward is east now
 
@@ -251,14 +252,14 @@ def test_parameter_protocol(sim: Sim) -> None:
     assert names["WPNAV_SPEED"] == 1000.0 and names["GUID_TIMEOUT"] == 3.0
     # The horizontal velocity loop is ArduCopter's, with its stock parameters.
     assert names["WPNAV_ACCEL"] == 250.0 and names["PSC_JERK_XY"] == 5.0
-    assert names["ANGLE_MAX"] == 3000.0 and names["SIM_TAU_TRK"] == pytest.approx(0.2)
+    assert names["ANGLE_MAX"] == 3000.0 and names["SIM_TAU_ATT"] == pytest.approx(0.2)
     gone = {"SIM_TAU_SPD", "SIM_TAU_CRS", "SIM_SNAP_SPD", "SIM_SPD_MIN", "SIM_LAT_ACC"}
     assert not (gone | {"SIM_TURN_DEG"}) & names.keys()
     for name, value, gain, si in (
         ("WPNAV_ACCEL", 400.0, "accel_max_mps2", 4.0),
         ("PSC_JERK_XY", 8.0, "jerk_max_mps3", 8.0),
         ("ANGLE_MAX", 4500.0, "lean_max_rad", math.radians(45.0)),
-        ("SIM_TAU_TRK", 0.3, "tau_track_s", 0.3),
+        ("SIM_TAU_ATT", 0.3, "tau_attitude_s", 0.3),
     ):
         ok = sim.send(dialect.MAVLink_param_set_message(1, 1, name.encode(), value, 9))
         assert ok[0].param_value == pytest.approx(value)
@@ -269,11 +270,11 @@ def test_parameter_protocol(sim: Sim) -> None:
         ("PSC_JERK_XY", 25.0, 8.0),
         ("ANGLE_MAX", 500.0, 4500.0),
         ("ANGLE_MAX", 9000.0, 4500.0),
-        ("SIM_TAU_TRK", 0.0, 0.3),
+        ("SIM_TAU_ATT", 0.0, 0.3),
     ):
         refused = sim.send(dialect.MAVLink_param_set_message(1, 1, name.encode(), bad, 9))
         assert refused[0].param_value == pytest.approx(kept)
-    stock = {"WPNAV_ACCEL": 250.0, "PSC_JERK_XY": 5.0, "ANGLE_MAX": 3000.0, "SIM_TAU_TRK": 0.2}
+    stock = {"WPNAV_ACCEL": 250.0, "PSC_JERK_XY": 5.0, "ANGLE_MAX": 3000.0, "SIM_TAU_ATT": 0.2}
     for name, value in stock.items():
         sim.send(dialect.MAVLink_param_set_message(1, 1, name.encode(), value, 9))
     assert vars(sim.core.model.gains(0)) == pytest.approx(vars(dynamics.Gains()))  # float32
@@ -293,12 +294,14 @@ def test_parameter_protocol(sim: Sim) -> None:
     assert sim.core.model.limits(0).speed_max_mps == pytest.approx(3.0)
     sim.fly()
     top = 0.0
-    for _ in range(25):  # 5 s: a 3 m/s step is within 0.01 m/s of it by about 4 s
+    for _ in range(40):  # 8 s: a 3 m/s step is within 1 % of it by 7.4 s
         sim.setpoint(MASK_VEL_YAW, vx=8.0)
         sim.run(0.2)
         top = max(top, sim.snap().speed)
-    assert sim.snap().speed == pytest.approx(3.0, abs=0.01)  # the new speed limit holds
-    assert top <= 3.0 + 1e-9
+    assert sim.snap().speed == pytest.approx(3.0, abs=0.03)  # the new speed limit holds
+    # The setpoint is cut to it; the vehicle overshoots it a little as its position loop
+    # catches up the lag, as the firmware does (5.14 m/s on a 5 m/s step).
+    assert 3.0 < top <= 3.0 * 1.04
 
 
 def test_message_interval_and_data_streams(sim: Sim) -> None:
@@ -510,10 +513,10 @@ def test_dynamics_limits_and_ground() -> None:
     cmd.motors_on[:] = True
     cmd.alt_target[:] = 5.0
     cmd.vel_east[:] = 9.0
-    for _ in range(500):
+    for _ in range(750):
         state = dynamics.step(state, cmd, model, 0.02)
     assert state.alt == pytest.approx([5.0, 5.0], abs=0.05)
-    assert state.horizontal[:, 2] == pytest.approx([9.0, 2.0], abs=0.01)
+    assert state.horizontal[:, 2] == pytest.approx([9.0, 2.0], rel=0.01)
     cmd.motors_on[:] = False
     for _ in range(200):
         state = dynamics.step(state, cmd, model, 0.02)
@@ -541,8 +544,8 @@ def test_hostile_messages_cause_no_fault_and_it_still_flies() -> None:
     assert np.isfinite(sim.core.state.horizontal).all() and np.isfinite(sim.core.state.alt).all()
     assert sim.core.vehicles[0].counters["setpoint_unsupported"] > 100
     # Put back what the fuzz may legally have changed, then fly again.
-    # (hostile_message sets WPNAV_SPEED, GUID_TIMEOUT, PSC_JERK_XY and SIM_TAU_TRK by name)
-    stock = {"WPNAV_SPEED": 1000.0, "GUID_TIMEOUT": 3.0, "PSC_JERK_XY": 5.0, "SIM_TAU_TRK": 0.2}
+    # (hostile_message sets WPNAV_SPEED, GUID_TIMEOUT, PSC_JERK_XY and SIM_TAU_ATT by name)
+    stock = {"WPNAV_SPEED": 1000.0, "GUID_TIMEOUT": 3.0, "PSC_JERK_XY": 5.0, "SIM_TAU_ATT": 0.2}
     for name, value in stock.items():
         sim.send(dialect.MAVLink_param_set_message(1, 1, name.encode(), value, 9))
     assert vars(sim.core.model.gains(0)) == pytest.approx(vars(dynamics.Gains()))  # float32
@@ -550,60 +553,75 @@ def test_hostile_messages_cause_no_fault_and_it_still_flies() -> None:
     sim.ack(dialect.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
     sim.run(5.0)
     sim.fly(5.0)
-    sim.stream(MASK_VEL_YAW, 4.0, vx=2.0)  # a 2 m/s step is within 1 % by 2.9 s
-    assert sim.last("LOCAL_POSITION_NED").vx == pytest.approx(2.0, abs=0.05)
+    sim.stream(MASK_VEL_YAW, 8.0, vx=2.0)  # a 2 m/s step is within 1 % by 7.2 s
+    assert sim.last("LOCAL_POSITION_NED").vx == pytest.approx(2.0, abs=0.02)
 
 
-def test_attitude_tilts_into_the_acceleration(sim: Sim) -> None:
+def test_attitude_tilts_into_the_acceleration_and_the_drag(sim: Sim) -> None:
     sim.fly()
     sim.telemetry[0].clear()
     gains = sim.core.model.gains(0)
-    # A 5 m/s step: the jerk-limited ramp (PSC_JERK_XY) reaches WPNAV_ACCEL after 0.5 s, the
-    # airframe 0.2 s behind, so a second in it leans by atan(accel / g) (0.25 rad).
-    full_lean = math.atan(gains.accel_max_mps2 / dynamics.GRAVITY_MPS2)
+    lean_max = gains.lean_max_rad
+    # A 5 m/s step: a second in, the target accelerates at WPNAV_ACCEL and the airframe leans
+    # further, for the drag and for the lag its loop catches up; never past ANGLE_MAX.
+    ramp_lean = math.atan(gains.accel_max_mps2 / dynamics.GRAVITY_MPS2)
     sim.stream(MASK_VEL_YAW, 1.0, vx=5.0, yaw=0.0)  # accelerate north while facing north
     att = sim.last("ATTITUDE")
-    assert att.pitch == pytest.approx(-full_lean, abs=0.01) and abs(att.roll) < 1e-3  # nose down
-    # Face west, fly north (north is right); settled after the rest of the step's 4.5 s.
-    sim.stream(MASK_VEL_YAW, 4.0, vx=5.0, yaw=-math.pi / 2)
+    assert -lean_max < att.pitch < -ramp_lean and abs(att.roll) < 1e-3  # nose down
+    # Face west, fly north (north is right). Settled, the lean holds the drag off, as a real
+    # multicopter cruises leaning (ArduCopter's telemetry: 10-12 degrees at 5 m/s).
+    sim.stream(MASK_VEL_YAW, 9.0, vx=5.0, yaw=-math.pi / 2)
     att = sim.last("ATTITUDE")
-    assert abs(att.roll) < 0.005 and abs(att.pitch) < 0.005  # steady: level
+    cruise_lean = math.atan(gains.drag_per_s * 5.0 / dynamics.GRAVITY_MPS2)
+    assert att.roll == pytest.approx(cruise_lean, abs=0.01) and abs(att.pitch) < 0.005
     sim.stream(MASK_VEL_YAW, 1.2, vx=0.0, yaw=-math.pi / 2)  # brake, still at 3 m/s
     att = sim.last("ATTITUDE")
-    # Decelerating = accelerating south = to the left: left wing down, by as much as it may.
-    assert att.roll == pytest.approx(-full_lean, abs=0.01) and abs(att.pitch) < 1e-3
-    # Never more than WPNAV_ACCEL: the lean cap (ANGLE_MAX, g tan 30 deg) is not reached.
+    # Decelerating = accelerating south = to the left: left wing down (the drag brakes too).
+    assert att.roll < -0.05 and abs(att.pitch) < 1e-3
     attitudes = [m for m in sim.telemetry[0] if m.get_type() == "ATTITUDE"]
-    accels = [
-        dynamics.GRAVITY_MPS2 * math.hypot(math.tan(m.roll), math.tan(m.pitch)) for m in attitudes
-    ]
-    assert len(accels) > 50 and max(accels) <= gains.accel_max_mps2 + 1e-3
+    leans = [math.atan(math.hypot(math.tan(m.roll), math.tan(m.pitch))) for m in attitudes]
+    assert len(leans) > 50 and max(leans) <= lean_max + 1e-3
 
 
 def test_fixed_velocity_with_yaw_rate_flies_straight_while_the_body_turns(sim: Sim) -> None:
     sim.fly()
-    # 5 s of the same north velocity with a yaw rate, at 5 Hz (a 4 m/s step settles in 4.5 s)
-    sim.stream(MASK_VEL_YAWRATE, 5.0, vx=4.0, yaw_rate=0.5)
+    # 8 s of the same north velocity with a yaw rate, at 5 Hz (a 4 m/s step is within 1 % by
+    # 7.6 s)
+    sim.stream(MASK_VEL_YAWRATE, 8.0, vx=4.0, yaw_rate=0.5)
     lp, att = sim.last("LOCAL_POSITION_NED"), sim.last("ATTITUDE")
-    assert lp.vx == pytest.approx(4.0, abs=0.01) and abs(lp.vy) < 1e-3  # course stays north
+    assert lp.vx == pytest.approx(4.0, abs=0.04) and abs(lp.vy) < 1e-3  # course stays north
     assert att.yawspeed == pytest.approx(0.5)
+
+
+def velocity_loop_response(gains: dynamics.Gains, rate: float) -> complex:
+    """The velocity the loop holds for a unit setpoint turning at `rate`: its linear transfer
+    function at s = j rate, unsaturated. The shaping is first order, K / (s + K), K = jerk /
+    accel; the cascade C(s) (1 + P_pos / s), C = P + I / s + D s w_f / (s + w_f), flies an
+    airframe (s + drag)(1 + tau s) with the target acceleration s fed forward."""
+    s = 1j * rate
+    k = gains.jerk_max_mps3 / gains.accel_max_mps2
+    w_f = 2.0 * math.pi * dynamics.VEL_D_FILTER_HZ
+    cascade = (gains.vel_p_per_s + gains.vel_i_per_s2 / s + gains.vel_d * s * w_f / (s + w_f)) * (
+        1.0 + gains.pos_p_per_s / s
+    )
+    airframe = (s + gains.drag_per_s) * (1.0 + gains.tau_attitude_s * s)
+    return k / (s + k) * (s + cascade) / (airframe + cascade)
 
 
 def test_turning_setpoint_stream_is_followed_with_a_bounded_lag(sim: Sim) -> None:
     """As ArduCopter: a velocity stream turning at a steady rate is not predicted, it is
-    followed. Unsaturated (the turn needs speed * rate = 2 m/s/s < WPNAV_ACCEL), the loop is the
-    kinematic target's 1 / K = accel / jerk = 0.5 s and the airframe's tau_track = 0.2 s in
-    series, so the course settles atan(w 0.5) + atan(w 0.2) = 0.277 rad (0.69 s) behind the
-    turning setpoint, less half the 0.2 s stream period it holds each one for, and the speed at
-    speed / sqrt((1 + (w 0.5)^2)(1 + (w 0.2)^2)) = 4.89 m/s."""
+    followed. Unsaturated (the turn needs speed * rate = 2 m/s/s < WPNAV_ACCEL), the loop is
+    linear, so the course settles behind the turning setpoint by the phase of its response at
+    the turn rate (less half the 0.2 s stream period it holds each one for), and the speed at
+    its gain."""
     sim.fly()
     rate, speed, period = 0.4, 5.0, 0.2  # turning clockwise seen from above (NED yaw sense)
     gains = sim.core.model.gains(0)
-    lags = (gains.accel_max_mps2 / gains.jerk_max_mps3, gains.tau_track_s)
-    lag = sum(math.atan(rate * tau) for tau in lags) - rate * period / 2.0
-    held = speed / math.prod(math.hypot(1.0, rate * tau) for tau in lags)
+    response = velocity_loop_response(gains, rate)
+    lag = -cmath.phase(response) - rate * period / 2.0
+    held = speed * abs(response)
     errors, speeds, accels = [], [], []
-    for k in range(60):  # 12 s, 4.8 rad of turn
+    for k in range(100):  # 20 s, 8 rad of turn
         heading = rate * period * k  # of the velocity, clockwise from north
         vx, vy = speed * math.cos(heading), speed * math.sin(heading)
         sim.setpoint(MASK_VEL_YAWRATE, vx=vx, vy=vy, yaw_rate=rate)
@@ -613,11 +631,13 @@ def test_turning_setpoint_stream_is_followed_with_a_bounded_lag(sim: Sim) -> Non
         errors.append(frames.wrap_pi(frames.psi_to_yaw(s.course) - heading))
         speeds.append(s.speed)
         accels.append(math.hypot(s.accel_east, s.accel_north))
-    steady = slice(25, None)  # after 5 s: the 5 m/s start-up step has settled
-    assert errors[steady] == pytest.approx([-lag] * 35, abs=0.01)  # lagging, and no more
-    assert max(errors[steady]) - min(errors[steady]) < 1e-3  # a steady lag, not a growing one
-    assert speeds[steady] == pytest.approx([held] * 35, abs=0.01)  # the speed held
-    assert max(accels) <= gains.accel_max_mps2 + 1e-9
+    steady = slice(50, None)  # after 10 s: the 5 m/s start-up step has settled
+    # lagging, and no more (the 20 ms physics step adds a few mrad to the continuous loop's)
+    assert errors[steady] == pytest.approx([-lag] * 50, abs=0.015)
+    # a steady lag, not a growing one (the integrator, its slowest mode, settles the last mrad)
+    assert max(errors[steady]) - min(errors[steady]) < 2e-3
+    assert speeds[steady] == pytest.approx([held] * 50, abs=0.02)  # the speed held
+    assert max(accels) <= gains.lean_accel_mps2 + 1e-9
 
 
 @pytest.mark.parametrize("frame", [dialect.MAV_FRAME_BODY_NED, dialect.MAV_FRAME_BODY_OFFSET_NED])

@@ -55,7 +55,7 @@ def hostile_message(rng: np.random.Generator, target: int) -> Message:
             *(f() for _ in range(9)),
         )  # fmt: skip
     if kind == 4:
-        names = (b"WPNAV_SPEED", b"GUID_TIMEOUT", b"PSC_JERK_XY", b"SIM_TAU_TRK", b"SYSID_THISMAV")
+        names = (b"WPNAV_SPEED", b"GUID_TIMEOUT", b"PSC_JERK_XY", b"SIM_TAU_ATT", b"SYSID_THISMAV")
         name = names[i(0, len(names))] if i(0, 2) else rng.bytes(i(0, 17))
         return d.MAVLink_param_set_message(target, 1, name, f(), i(0, 11))
     if kind == 5:
