@@ -86,7 +86,7 @@ class Gains:
     lean_max_rad: float = DEFAULT_RESPONSE.lean_max_rad
     """Largest lean angle; the airframe's acceleration is at most g tan of it (ANGLE_MAX)."""
     pos_p_per_s: float = 1.0
-    """Position error to velocity (PSC_POSXY_P); 0: no position loop (PX4's offboard velocity)."""
+    """Position error to velocity (PSC_POSXY_P); 0: no position loop."""
     vel_p_per_s: float = 2.0
     """Velocity error to acceleration (PSC_VELXY_P)."""
     vel_i_per_s2: float = 1.0

@@ -9,8 +9,8 @@ autopilot's own parameters with that autopilot's defaults: ArduCopter's WPNAV_AC
 ANGLE_MAX, WPNAV_SPEED and its cascade's PSC_POSXY_P and PSC_VELXY_P/I/D (the loop fitted to the
 real firmware's responses); PX4's MPC_ACC_HOR_MAX, MPC_JERK_MAX, MPC_TILTMAX_AIR and
 MPC_XY_VEL_MAX (modelled with the same loop and ArduCopter's cascade gains, not measured: PX4's
-own MPC_XY_VEL_*_ACC gains are not modelled). The airframe's drag and
-attitude lag are the model's (SIM_DRAG, SIM_TAU_ATT).
+own MPC_XY_VEL_*_ACC gains are not modelled). The airframe's drag and attitude lag are the
+model's (SIM_DRAG, SIM_TAU_ATT).
 A set outside the range, non-finite, or breaking a cross-check is refused: the value stays and
 PARAM_VALUE echoes it, which is how the protocol says no.
 """

@@ -67,15 +67,16 @@ class StoppingModel:
         """How long a new setpoint's speed is flown before a stop that follows it bites."""
         return self.period_s + self.lag_s
 
-    def closing_speed_limit(self, clearance_m: float) -> float:
-        """Highest speed towards an obstacle `clearance_m` away (after the vehicle's own
+    def closing_speed_limits(self, clearance_m: FloatArray) -> FloatArray:
+        """Highest speed towards each obstacle `clearance_m` away (after the vehicle's own
         answer time) from which it can still stop short: w T + w^2 / (2 a) <= clearance.
         Negative clearance (already too close) asks for a retreat, at clearance / T, which
         joins the stopping bound smoothly at 0."""
         t, a = self.response_s, self.brake_mps2
-        if clearance_m <= 0.0:
-            return max(clearance_m / t, -RETREAT_MAX_MPS)
-        return a * (-t + math.sqrt(t * t + 2.0 * clearance_m / a))
+        clearance = np.asarray(clearance_m, dtype=np.float64)
+        stopping = a * (-t + np.sqrt(t * t + 2.0 * np.maximum(clearance, 0.0) / a))
+        retreat = np.maximum(clearance / t, -RETREAT_MAX_MPS)
+        return np.asarray(np.where(clearance <= 0.0, retreat, stopping), dtype=np.float64)
 
     def clearance_after_answer(
         self, clearance_m: FloatArray, closing_mps: FloatArray
@@ -121,18 +122,15 @@ def obstacle_bounds(
     moving = np.isfinite(peer_velocities[:, 0])
     still = ~moving
     bounds = np.empty(obstacles.shape[0])
-    bounds[still] = _speed_limits(model, model.clearance_after_answer(clearance[still], own[still]))
+    bounds[still] = model.closing_speed_limits(
+        model.clearance_after_answer(clearance[still], own[still])
+    )
     if moving.any():
         theirs = np.einsum("ki,ki->k", normals[moving], peer_velocities[moving])
         pair = dataclasses.replace(model, brake_mps2=2.0 * model.brake_mps2)
         left = pair.clearance_after_answer(clearance[moving], own[moving] - theirs)
-        bounds[moving] = 0.5 * (_speed_limits(pair, left) + own[moving] + theirs)
+        bounds[moving] = 0.5 * (pair.closing_speed_limits(left) + own[moving] + theirs)
     return normals, bounds
-
-
-def _speed_limits(model: StoppingModel, clearances: FloatArray) -> FloatArray:
-    """`StoppingModel.closing_speed_limit` of each clearance."""
-    return np.array([model.closing_speed_limit(float(c)) for c in clearances], dtype=np.float64)
 
 
 def nearest_in_halfplanes(point: FloatArray, normals: FloatArray, bounds: FloatArray) -> FloatArray:
