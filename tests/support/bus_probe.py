@@ -1,13 +1,14 @@
 """A bus member for tests across the network lab, run inside a lab host:
 
     python -m tests.support.bus_probe --id 1 --seconds 8 [--zenoh-* ...] [--spoof 5]
-                                      [--last-seconds 10]
+                                      [--last-seconds 10] [--count-after 5]
 
 For `--seconds` it publishes its own state every 50 ms (and, with `--spoof K`, a well-formed
 state of agent K on agent K's key, as a captured vehicle would try), takes every state the bus
 lets in, and at the end prints one JSON line: {"heard": {id: count}, "rejected": {...},
 "heard_last": [the ids heard in the last `--last-seconds`], "max_gap_s": {id: the longest
-wait between two of its states}, "first_s": {id: when it was first heard, from the start}}.
+wait between two of its states}, "first_s": {id: when it was first heard, from the start}};
+with `--count-after S`, states taken in the first S seconds count for none of these.
 It ends by itself; a bus that cannot be opened prints {"error": ...} and exits 3."""
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=8.0)
     parser.add_argument("--spoof", type=int, default=None, metavar="K")
     parser.add_argument("--last-seconds", type=float, default=1.0, metavar="S")
+    parser.add_argument("--count-after", type=float, default=0.0, metavar="S")
     add_bus_flags(parser)
     args = parser.parse_args(argv)
     heard: Counter[int] = Counter()
@@ -53,8 +55,10 @@ def main(argv: list[str] | None = None) -> int:
                 bus.put_raw(wire.state_key(SWARM, args.spoof), spoofed)
             time.sleep(PUBLISH_EVERY_S)
             for msg, _ in bus.take_states():
-                heard[msg.id] += 1
                 now = time.monotonic()
+                if now - began < args.count_after:
+                    continue
+                heard[msg.id] += 1
                 if msg.id in last_heard:
                     max_gap[msg.id] = max(max_gap.get(msg.id, 0.0), now - last_heard[msg.id])
                 first.setdefault(msg.id, now - began)
