@@ -124,10 +124,13 @@ def test_guided_is_retried_until_the_ekf_is_ready_then_flies_the_right_way(
     assert north.y - moved.y > 6.0
     assert north.up == pytest.approx(10.0, abs=0.5)  # altitude held with vz = 0
     link.hold()  # at the point where it is now
-    collect(link, 8.0)  # beyond GUIDED's 3 s velocity timeout: the point target holds
+    # Beyond GUIDED's 3 s velocity timeout the point target holds. From 4 m/s the vehicle
+    # brakes 4-5 m past the point, flies back and swings through it once more (the cascade's
+    # integrator unwinds the drag it had learned): 0.2 m/s at 8 s, under 0.06 m/s from 9.5 s.
+    collect(link, 11.0)
     still = own_state(link.fix, link.yaw, ORIGIN)
     assert math.hypot(still.x - north.x, still.y - north.y) < 1.0
-    assert still.speed < 0.2
+    assert still.speed < 0.1
     link.land(5.0)
     link.wait(lambda: link.fix is not None and link.fix.relative_alt_m < 0.2, 10.0, "land",
               lambda: None)  # fmt: skip
