@@ -170,7 +170,7 @@ def test_px4_path_hold_arm_takeoff_offboard_and_the_abort_modes(tmp_path: Path) 
         assert moved.up == pytest.approx(10.0, abs=0.5)
         # Guided with nothing to fly: keep_guided's hover setpoints hold OFFBOARD past
         # COM_OF_LOSS_T (1 s), where a silent link would fail safe.
-        end = link.fix.time_boot_ms + 3000
+        end = link.fix.time_boot_ms + 4000  # (braking from 4 m/s: 0.22 m/s at 3 s, < 0.1 at 4 s)
         link.wait(lambda: link.fix is not None and link.fix.time_boot_ms >= end, 10.0, "hover",
                   link.keep_guided)  # fmt: skip
         assert link.heartbeat.custom_mode == 6 << 16
