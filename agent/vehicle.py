@@ -133,6 +133,15 @@ per scenario, 7 runs over 1.25; 0.5, 8 over; 0, 1 over but 9-10 u_psi sign chang
 vehicle-minute on ten vehicles); see the README."""
 
 
+LAGGING_BACKWARD_SHARE = 0.0
+"""The share of the swarm term's backward pull a lagging vehicle keeps
+(`GuidanceParams.swarm_backward_share`). Pulled back by a neighbour too close ahead or by ones
+far behind, a vehicle that cannot stop flies a loop; lagging, it comes out 50-100 m behind the
+mesh, and the mesh waits for it or goes back for it (SITL-vehicle campaign, 50 runs: 1, the
+paper's field, 4 runs over 1.25 times the ideal vehicle's time; 0.5, 2; 0, none); see the
+README."""
+
+
 def threat_distance_m(params: GuidanceParams, response: VelocityResponse) -> float:
     """Edge-to-edge distance from which two such vehicles meeting head-on at the cruise speed
     can both still stop: they close for one tick and the velocity lag before their braking
@@ -150,7 +159,8 @@ def tuned_for(params: GuidanceParams, response: VelocityResponse) -> GuidancePar
     (first-order, `lag_s`) and plans no harder acceleration, along or across the path, nor a
     higher speed than the vehicle flies; the field's gains are scaled to the lag
     (`field_gain_scale`); its heading inertia is cut (`LAGGING_INERTIA_SHARE`) and held to its
-    last demand, not to its lagging heading (`GuidanceParams.heading_inertia_reference`); bodies
+    last demand, not to its lagging heading (`GuidanceParams.heading_inertia_reference`); its
+    neighbours turn it sideways but not back (`LAGGING_BACKWARD_SHARE`); bodies
     become threats from where it can still stop (`threat_distance_m`). The mission's own bounds
     stay where they are tighter; the cruise speed is kept (a vehicle slower than the mission's
     cruise is the mission's problem, not something to hide here)."""
@@ -163,6 +173,11 @@ def tuned_for(params: GuidanceParams, response: VelocityResponse) -> GuidancePar
         k_attractive=params.k_attractive * scale,
         heading_inertia=params.heading_inertia * (LAGGING_INERTIA_SHARE if lagging else 1.0),
         heading_inertia_reference="demand" if lagging else params.heading_inertia_reference,
+        swarm_backward_share=(
+            min(params.swarm_backward_share, LAGGING_BACKWARD_SHARE)
+            if lagging
+            else params.swarm_backward_share
+        ),
         safety_distance_m=max(params.safety_distance_m, threat_distance_m(params, response)),
         velocity_lag_s=response.lag_s,
         accel_tangential_max_mps2=min(params.accel_tangential_max_mps2, accel),

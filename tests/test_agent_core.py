@@ -32,6 +32,7 @@ from agent.peers import PeerTable, unheard_members
 from agent.scenario import Scenario
 from agent.vehicle import (
     DEFAULT_RESPONSE,
+    LAGGING_BACKWARD_SHARE,
     LAGGING_INERTIA_SHARE,
     TRACKING_LAG_S,
     field_gain_scale,
@@ -325,6 +326,8 @@ def test_vehicle_response_from_the_autopilots_parameters_tunes_the_guidance() ->
     # Its heading lags its plan: a share of the heading inertia stays, held to the last demand.
     assert params.heading_inertia == pytest.approx(base.heading_inertia * LAGGING_INERTIA_SHARE)
     assert params.heading_inertia_reference == "demand"
+    # Its neighbours turn it aside, not round (a loop costs a lagging vehicle the mesh).
+    assert params.swarm_backward_share == LAGGING_BACKWARD_SHARE < base.swarm_backward_share
     # A lean limit below the shaping's acceleration caps what the vehicle makes.
     steep = response_from_params(
         False,

@@ -366,3 +366,58 @@ def test_demanded_heading_moves_a_bounded_angle_when_the_inputs_move_a_little(
     after = guidance_demand(ORIGIN, turned, moved, target, SMOOTH)
     assert abs(float(wrap_angle(after.heading - before.heading))) <= math.radians(1.0)
     assert abs(after.speed - before.speed) <= 0.05
+
+
+# ------------------------------------------------- the backward pull (lagging vehicles)
+
+NO_BACKWARD = dataclasses.replace(PARAMS, swarm_backward_share=0.0)
+
+
+def test_a_leader_with_its_neighbours_far_behind_slows_but_is_not_turned_back() -> None:
+    """The paper's field (share 1) turns a vehicle 60 m ahead of its neighbour round towards it
+    (through the ramp's weight of a neighbour behind); with share 0 the neighbour still pulls it
+    sideways, the target keeps it going, and eq. 9 alone makes it wait."""
+    behind = polar(60.0, math.radians(-130.0))
+    paper = guidance_demand(ORIGIN, 0.0, behind[None], FAR_EAST, PARAMS)
+    cut = guidance_demand(ORIGIN, 0.0, behind[None], FAR_EAST, NO_BACKWARD)
+    assert abs(float(wrap_angle(paper.heading))) > math.pi / 2  # the field points backwards
+    assert 0.0 > float(wrap_angle(cut.heading)) > -math.pi / 2  # sideways, towards it, forwards
+    assert cut.speed == paper.speed < PARAMS.cruise_speed_mps  # eq. 9 unchanged: it waits
+
+
+def test_a_neighbour_too_close_ahead_turns_the_vehicle_aside_not_round() -> None:
+    """Repulsion from a neighbour 10 m dead ahead points backwards: cut, it leaves the sideways
+    part (here none but the target's) and eq. 9 slows the vehicle."""
+    ahead = polar(10.0, math.radians(20.0))
+    paper = guidance_demand(ORIGIN, 0.0, ahead[None], FAR_EAST, PARAMS)
+    cut = guidance_demand(ORIGIN, 0.0, ahead[None], FAR_EAST, NO_BACKWARD)
+    assert abs(float(wrap_angle(paper.heading))) > math.pi / 2
+    assert -math.pi / 2 < float(wrap_angle(cut.heading)) < 0.0  # away from it, to the right
+    assert cut.speed < PARAMS.cruise_speed_mps
+
+
+@PROPERTY
+@given(
+    heading=angle,
+    seed=st.integers(0, 2**32 - 1),
+    k=st.integers(1, 6),
+    share=st.floats(0.0, 1.0),
+)
+def test_the_cut_only_shortens_the_swarm_terms_pull_against_the_heading(
+    heading: float, seed: int, k: int, share: float
+) -> None:
+    """With the target straight ahead (and no inertia), the demand with any share < 1 is never
+    further from the heading than the paper's, and with share 0 it is at most 90 deg off."""
+    rng = np.random.default_rng(seed)
+    neighbours = rng.uniform(-120.0, 120.0, size=(k, 2))
+    assume(np.min(np.linalg.norm(neighbours, axis=1)) > 1.0)
+    target = 10_000.0 * np.array([math.cos(heading), math.sin(heading)])
+    paper = guidance_demand(ORIGIN, heading, neighbours, target, PARAMS)
+    shared = dataclasses.replace(PARAMS, swarm_backward_share=share)
+    cut = guidance_demand(ORIGIN, heading, neighbours, target, shared)
+    off_paper = abs(float(wrap_angle(paper.heading - heading)))
+    off_cut = abs(float(wrap_angle(cut.heading - heading)))
+    assert off_cut <= off_paper + 1e-9
+    none = guidance_demand(ORIGIN, heading, neighbours, target, NO_BACKWARD)
+    assert abs(float(wrap_angle(none.heading - heading))) <= math.pi / 2 + 1e-9
+    assert cut.speed == paper.speed  # eq. 9 is not touched

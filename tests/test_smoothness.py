@@ -16,6 +16,7 @@ from typing import Any, cast
 import numpy as np
 import pytest
 
+import agent.vehicle
 from agent.bus import wire
 from agent.scenario import Scenario, load_scenario, on_sitl_vehicle, scenario_dir
 from gcs.cli import main
@@ -198,32 +199,37 @@ def test_ten_vehicles_fly_without_command_chatter() -> None:
 
 
 @pytest.mark.slow
-def test_ten_lagging_vehicles_fly_without_command_chatter() -> None:
+def test_ten_lagging_vehicles_fly_without_command_chatter(monkeypatch: pytest.MonkeyPatch) -> None:
     """The same on the SITL's ArduCopter (the live chain's 0.2 s delay, compensated), where a
-    share of the heading inertia holds to the last demand (`agent.vehicle.tuned_for`): the whole
-    of s1_n10 seed 0 measured 5.2 sign changes per vehicle-minute with it, 9.4 with the paper's
-    eq. 8 (the first minute alone tells them apart less: 6.1 against 7.6)."""
+    share of the heading inertia holds to the last demand and the swarm term does not pull
+    backwards (`agent.vehicle.tuned_for`): the whole of s1_n10 seed 0 measured 4.9 sign changes
+    per vehicle-minute with both, 9.4 with the paper's eq. 8 and field (c = 0 and the full
+    backward pull; c = 0 alone: 6.2, the cut removes the flips of a backward-pointing field
+    too)."""
     scenario = load_scenario(scenario_dir() / "s1_n10.toml")
     lagging = on_sitl_vehicle(scenario, 0.2, compensate_delay=True)
-    smooth, rough = _chatter_with_and_without_inertia(lagging, must_arrive=True)
+    smooth, rough = _chatter_with_and_without_inertia(lagging, must_arrive=True, paper=monkeypatch)
     assert rough > 1.5 * smooth
 
 
 def _chatter_with_and_without_inertia(
-    scenario: Scenario, must_arrive: bool = False
+    scenario: Scenario, must_arrive: bool = False, paper: pytest.MonkeyPatch | None = None
 ) -> tuple[float, float]:
     """u_psi sign changes per vehicle-minute of seed 0 flown as shipped, held to issue 11's bars
-    (<= 8, flown turn rate <= 0.35 rad/s RMS), and flown with the paper's eq. 8 (c = 0)."""
+    (<= 8, flown turn rate <= 0.35 rad/s RMS), and flown with the paper's eq. 8 (c = 0); given
+    `paper`, with the paper's field on a lagging vehicle too (its full backward pull)."""
     flown = simulate(scenario, 0).summary
     assert flown["arrived"] or not must_arrive, flown
     smooth = flown["smoothness"]
     assert smooth["u_psi_sign_changes_per_min"] is not None
     assert smooth["u_psi_sign_changes_per_min"] <= 8.0, smooth
     assert smooth["turn_rate_rms_rps"] is not None and smooth["turn_rate_rms_rps"] <= 0.35, smooth
-    paper = dataclasses.replace(
+    eq8 = dataclasses.replace(
         scenario, params=dataclasses.replace(scenario.params, heading_inertia=0.0)
     )
-    rough = simulate(paper, 0).summary["smoothness"]["u_psi_sign_changes_per_min"]
+    if paper is not None:
+        paper.setattr(agent.vehicle, "LAGGING_BACKWARD_SHARE", 1.0)
+    rough = simulate(eq8, 0).summary["smoothness"]["u_psi_sign_changes_per_min"]
     assert rough is not None
     return float(smooth["u_psi_sign_changes_per_min"]), float(rough)
 

@@ -85,6 +85,14 @@ class GuidanceParams:
     ahead_blend_deg: float = 90.0
     """Half-width of the ramp that smooths the ahead/behind operator of eq. 6 around the beam;
     0 is the paper's step (which makes a neighbour abeam flip the demand every tick)."""
+    swarm_backward_share: float = 1.0
+    """The share eq. 8 keeps of the swarm term's pull against the own heading (the ahead-weighted
+    sum of eq. 7, where it points backwards). 1 is the paper's field. Below 1 the neighbours still
+    turn the vehicle sideways, but less (0: never) back: along the track the spacing is then eq.
+    9's to keep (slow down behind a neighbour too close ahead or ahead of neighbours too far
+    behind). A vehicle that cannot stop (V >= V_min) and is pulled back flies a loop at its
+    turn-rate limit; a lagging one falls 50-100 m behind the mesh doing so, and the mesh waits
+    (`agent.vehicle.tuned_for` takes 0 for it)."""
     heading_inertia: float = 1.0
     """c: eq. 8 takes the direction of Gamma_i + c h_i, h_i the own heading's unit vector. In a
     formed mesh the swarm and target terms of Gamma_i nearly cancel and the direction of the
@@ -177,6 +185,7 @@ class GuidanceParams:
             "speed_slack_weight",
             "slack_quadratic_weight",
             "ahead_blend_deg",
+            "swarm_backward_share",
             "heading_inertia",
             "velocity_lag_s",
             "actuation_delay_s",
@@ -244,6 +253,7 @@ class GuidanceParams:
             f"must be at most {MAX_SETPOINT_HOLD_S:g} s",
         )
         _require(self.ahead_blend_deg <= 90.0, "ahead_blend_deg", "must be at most 90")
+        _require(self.swarm_backward_share <= 1.0, "swarm_backward_share", "must be at most 1")
         _require(
             10 <= self.solver_max_iter <= MAX_SOLVER_ITER,
             "solver_max_iter",

@@ -77,6 +77,17 @@ def ahead_weight(
     return np.asarray(np.clip((np.pi / 2 + blend - off_heading) / (2.0 * blend), 0.0, 1.0))
 
 
+def _backward_pull_cut(swarm_term: FloatArray, own_heading: float, share: float) -> FloatArray:
+    """The swarm term with `share` of its component against the heading (where it has one)."""
+    if share >= 1.0:
+        return swarm_term
+    h = heading_vector(own_heading)
+    along = float(swarm_term @ h)
+    if along >= 0.0:
+        return swarm_term
+    return np.asarray(swarm_term - (1.0 - share) * along * h, dtype=np.float64)
+
+
 def guidance_demand(
     own_position: FloatArray,
     own_heading: float,
@@ -95,6 +106,7 @@ def guidance_demand(
     )
     count = neighbour_positions.shape[0]
     swarm_term = (ahead @ gamma / count) if count else np.zeros(2)
+    swarm_term = _backward_pull_cut(swarm_term, own_heading, params.swarm_backward_share)
     target_term = params.k_target * unit(target - own_position, np.zeros(2))
     direction = swarm_term + target_term  # Gamma_i, eq. 7
     # Eq. 8 on Gamma_i + c h_i: continuous where Gamma_i nearly cancels (params.heading_inertia).
