@@ -203,7 +203,7 @@ def test_ten_lagging_vehicles_fly_without_command_chatter(monkeypatch: pytest.Mo
     """The same on the SITL's ArduCopter (the live chain's 0.2 s delay, compensated), where a
     share of the heading inertia holds to the last demand and the swarm term does not pull
     backwards (`agent.vehicle.tuned_for`): the whole of s1_n10 seed 0 measured 4.9 sign changes
-    per vehicle-minute with both, 9.4 with the paper's eq. 8 and field (c = 0 and the full
+    per vehicle-minute with both, 10.1 with the paper's eq. 8 and field (c = 0 and the full
     backward pull; c = 0 alone: 6.2, the cut removes the flips of a backward-pointing field
     too)."""
     scenario = load_scenario(scenario_dir() / "s1_n10.toml")
