@@ -18,8 +18,9 @@ from pathlib import Path
 from types import FrameType
 
 from agent.bus import BusConfigError, add_bus_flags, settings_from_args, wire
+from agent.config import DEFAULT_DIAG_HZ, AgentConfig
 from agent.guidance.params import MAX_ACTUATION_DELAY_S, ConfigError
-from agent.loop import DEFAULT_DIAG_HZ, Agent, AgentConfig
+from agent.loop import Agent
 from agent.mavlink.codec import SigningConfig, key_from_arg
 from agent.mavlink.link import LinkError
 from agent.mission import MissionSpec

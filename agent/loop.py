@@ -19,36 +19,28 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Literal
 
-import numpy as np
-
-from agent.bus import Bus, BusSettings, wire
+from agent.autopilot import OverrideWatch, read_response
+from agent.bus import Bus, wire
+from agent.config import AgentConfig, Stats, tick_phase_ms, ticks_per_diag
 from agent.decision import Decision, Guidance
+from agent.diag import DiagContext, count_outcome, solve_outcome, tick_diag
 from agent.guidance.params import ConfigError, GuidanceParams
 from agent.guidance.setpoint import altitude_hold_climb_rate
-from agent.mavlink.codec import SigningConfig
-from agent.mavlink.link import Heartbeat, LinkError, MavlinkLink, ShutdownError
+from agent.mavlink.link import LinkError, MavlinkLink, ShutdownError
 from agent.mavlink.messages import OwnState, own_state
-from agent.mavlink.modes import Autopilot, FlightMode, custom_mode, mode_label
+from agent.mavlink.modes import Autopilot, FlightMode, mode_label
 from agent.mission import MissionSpec
 from agent.peers import (
     IN_FLIGHT_STATUSES,
-    PEER_DROP_S,
-    PEER_STALE_S,
-    PeerClock,
     PeerTable,
     PeerView,
     unheard_members,
 )  # fmt: skip
 from agent.plausibility import PositionGate
 from agent.vehicle import (
-    ARDUCOPTER_PARAMS,
     DEFAULT_RESPONSE,
-    PX4_PARAMS,
     VelocityResponse,
-    response_from_params,
     tuned_for,
 )
 
@@ -56,30 +48,6 @@ log = logging.getLogger(__name__)
 
 VEHICLE_REPEAT_STATES = 25
 """The vehicle model is said again every this many states (5 s at 5 Hz)."""
-PARAM_READ_TIMEOUT_S = 5.0
-"""Wall seconds to read the vehicle's velocity-loop parameters before assuming the defaults."""
-DEFAULT_DIAG_HZ = 1.0
-"""Diagnostics on the bus per second of vehicle time. Each carries every tick since the
-previous one (`wire.encode_diags`), so the rate only sets how late the GCS hears them and how
-often it gets the predicted points: 1 Hz costs an agent about 0.35 kB/s of its link."""
-
-
-class OverrideWatch:
-    """Tells when the vehicle has left guided mode while the agent flies it: only after a
-    heartbeat has shown guided mode since guiding began, so an older heartbeat still carrying
-    the previous mode cannot count."""
-
-    def __init__(self, autopilot: Autopilot) -> None:
-        self.guided = custom_mode(autopilot, FlightMode.GUIDED)
-        self.seen_guided = False
-
-    def taken(self, heartbeat: Heartbeat | None) -> bool:
-        if heartbeat is None:
-            return False
-        if heartbeat.custom_mode == self.guided:
-            self.seen_guided = True
-            return False
-        return self.seen_guided
 
 
 ENDED_FROM: dict[str, tuple[wire.AgentStatus, ...]] = {
@@ -92,84 +60,7 @@ ENDED_FROM: dict[str, tuple[wire.AgentStatus, ...]] = {
 """The statuses in which the GCS's end-of-flight commands are acted on."""
 
 
-def tick_phase_ms(agent_id: int, period_ms: int) -> int:
-    """Offset of this agent's ticks within the period, spread by the golden ratio over ids.
-
-    Vehicles of a real swarm never tick in step. Here they share one SITL clock, and agents
-    started together would all wake on the same telemetry sample and queue for the same cores;
-    spread out, each tick finds the CPU free. The peer table extrapolates every state to the
-    tick's time, so the guidance does not depend on the phases."""
-    return int(((agent_id * 0.6180339887498949) % 1.0) * period_ms)
-
-
 # --- the process shell -------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class AgentConfig:
-    """One agent process, validated by the CLI."""
-
-    agent_id: int
-    connection: str
-    mission: MissionSpec | None
-    """None: wait for the mission the GCS publishes on the bus."""
-    swarm: str = "default"
-    bus: BusSettings = field(default_factory=BusSettings)
-    target_system: int | None = None
-    """The vehicle's MAVLink system id; None: the agent id."""
-    baud: int = 115200
-    abort_action: wire.AbortAction = "hold"
-    telemetry_timeout_s: float = 1.0
-    """Wall seconds without a position fix after which the agent stops commanding."""
-    peer_stale_s: float = PEER_STALE_S
-    """Vehicle seconds after which a silent peer is only a prediction."""
-    peer_drop_s: float = PEER_DROP_S
-    """Vehicle seconds after which a silent peer leaves the mesh (a static threat a while)."""
-    peer_clock: PeerClock = "own"
-    """Whether the peers' vehicle clocks are this vehicle's ("shared": one SITL process, or
-    synchronised autopilots), so a state's age is known whole; "own": each booted at its own
-    time, and only the delay beyond the least seen from a peer is known."""
-    stream_rate_hz: float = 20.0
-    heartbeat_timeout_s: float = 30.0
-    preflight_timeout_s: float = 180.0
-    """Wall seconds for the whole preflight (an ArduPilot EKF can take a minute)."""
-    velocity_lag_s: float | None = None
-    """Time constant of this vehicle's velocity loop, for the MPC's model (replaces the
-    mission's `velocity_lag_s`); None: the mission's value."""
-    actuation_delay_s: float | None = None
-    """Delay from a state measured to its setpoint acting, which the MPC predicts over
-    (replaces the mission's `actuation_delay_s`); None: the mission's value."""
-    mission_timeout_s: float = math.inf
-    """Wall seconds to wait for a mission on the bus."""
-    vehicle_model: Literal["read", "mission"] = "read"
-    """read: the guidance models the vehicle's velocity loop from its autopilot's parameters
-    (stock ArduCopter's when they cannot be read); mission: as the mission's parameters say."""
-    wait_go: bool = False
-    """After preflight, hold at altitude (status ready) until the GCS's go command."""
-    signing: SigningConfig | None = None
-    """MAVLink 2 signing of the autopilot link (`--signing-key`); None: unsigned."""
-    diag_hz: float = DEFAULT_DIAG_HZ
-    """Diagnostics published per second of vehicle time, each with the ticks since the last;
-    at or above the tick rate one per tick, each with its predicted points."""
-
-    @property
-    def vehicle_id(self) -> int:
-        return self.agent_id if self.target_system is None else self.target_system
-
-
-@dataclass
-class Stats:
-    ticks: int = 0
-    missed_deadlines: int = 0
-    tick_ms: list[float] = field(default_factory=list)
-    """Telemetry received -> setpoint sent, per tick, ms."""
-    compute_ms: list[float] = field(default_factory=list)
-    """Tick start -> setpoint sent (the guidance itself), per tick, ms."""
-    telemetry_failsafes: int = 0
-    slack_ticks: int = 0
-    fallback_ticks: int = 0
-    inaccurate_ticks: int = 0
-    """Running counts, over the ticks whose diag says guiding, that the diags carry."""
 
 
 class Agent:
@@ -635,51 +526,19 @@ class Agent:
     def _publish_diag(self, own: OwnState, decision: Decision | None, tick_ms: float) -> None:
         """This tick's diagnostics, published with the ticks before it every `_ticks_per_diag`
         (the running counts carried, so the GCS's sums need no diag to arrive)."""
-        result = decision.result if decision is not None else None
-        solution = result.solution if result is not None else None
-        predicted: tuple[tuple[float, float], ...] = ()
-        if solution is not None:
-            pts = np.asarray(solution.predicted_positions, dtype=np.float64).reshape(-1, 2)
-            if np.all(np.isfinite(pts)):
-                predicted = tuple((float(a), float(b)) for a, b in pts[: wire.MAX_PREDICTED])
-        solver_ms = float(solution.solver_ms) if solution is not None else 0.0
-        slack = bool(solution.slack_used) if solution is not None else False
-        fallback = bool(solution.fallback) if solution is not None else decision is not None
-        solver_status = solution.status.value if solution is not None else "none"
-        stats = self.stats
-        if self.status == "guiding":  # what the GCS sums, counted here once for all
-            stats.slack_ticks += slack
-            stats.fallback_ticks += fallback
-            stats.inaccurate_ticks += solver_status == "inaccurate"
-        diag = wire.DiagMessage(
-            id=self.config.agent_id,
+        outcome = solve_outcome(decision)
+        if self.status == "guiding":
+            count_outcome(self.stats, outcome)
+        context = DiagContext(
+            agent_id=self.config.agent_id,
             seq=self._seq,
             time_boot_ms=own.time_boot_ms,
             status=self.status,
-            tick_ms=_within(tick_ms, 0.0, wire.MAX_DIAG_MS),
-            solver_ms=_within(solver_ms, 0.0, wire.MAX_DIAG_MS),
-            solver_status=solver_status,
-            slack_used=slack,
-            fallback=fallback,
-            active_constraints=min(solution.active_threats, 255) if solution is not None else 0,
-            visible_neighbours=decision.neighbour_ids if decision is not None else (),
-            predicted=predicted,
-            missed_deadlines=stats.missed_deadlines,
             rejected=self.bus.rejected(),
-            command=_finite_pair(result.u_speed, result.u_heading, wire.MAX_INPUT)
-            if result is not None
-            else (0.0, 0.0),
-            setpoint=_finite_pair(decision.v_east, decision.v_north, wire.MAX_SPEED_MPS)
-            if decision is not None and not decision.arrived
-            else (0.0, 0.0),
             safety_overrides=self.guidance.safety_overrides if self.guidance is not None else 0,
-            overridden=decision is not None and decision.safety_override,
-            slack_ticks=stats.slack_ticks,
-            fallback_ticks=stats.fallback_ticks,
-            inaccurate_ticks=stats.inaccurate_ticks,
             interval_ms=self._diag_interval_ms,
         )
-        self._diags.append(diag)
+        self._diags.append(tick_diag(context, decision, outcome, tick_ms, self.stats))
         if len(self._diags) >= self._ticks_per_diag:
             self._flush_diags()
 
@@ -727,26 +586,6 @@ def _given_or(value: float | None, default: float) -> float:
     return default if value is None else value
 
 
-def ticks_per_diag(diag_hz: float, sample_period_s: float) -> int:
-    """Ticks one diag carries: one diag every 1/diag_hz of vehicle time, at most one per tick
-    and at least one per `wire.MAX_DIAG_TICKS`."""
-    return min(max(round(1.0 / (diag_hz * sample_period_s)), 1), wire.MAX_DIAG_TICKS)
-
-
-def _within(value: float, low: float, high: float) -> float:
-    """value clipped to [low, high], a non-finite one as low: a diag must always encode."""
-    return min(max(float(value), low), high) if math.isfinite(value) else low
-
-
-def _finite_pair(a: float, b: float, bound: float) -> tuple[float, float]:
-    """(a, b) clipped to +-bound, non-finite values as 0: a diag must always encode."""
-
-    def clean(v: float) -> float:
-        return min(max(float(v), -bound), bound) if math.isfinite(v) else 0.0
-
-    return clean(a), clean(b)
-
-
 def _default_link(config: AgentConfig) -> MavlinkLink:
     return MavlinkLink(
         config.connection, config.vehicle_id, config.agent_id, config.baud,
@@ -756,26 +595,3 @@ def _default_link(config: AgentConfig) -> MavlinkLink:
 
 def _default_bus(config: AgentConfig, vehicle_clock: Callable[[], float]) -> Bus:
     return Bus(config.bus, config.swarm, config.agent_id, vehicle_clock, config.peer_drop_s)
-
-
-def read_response(link: MavlinkLink, agent_id: int, idle: Callable[[], None]) -> VelocityResponse:
-    """The vehicle's velocity loop from its autopilot's parameters; the stock ArduCopter loop,
-    with a warning, when they cannot be read."""
-    px4 = link.autopilot is Autopilot.PX4
-    names = PX4_PARAMS if px4 else ARDUCOPTER_PARAMS
-    values = link.read_params(names, PARAM_READ_TIMEOUT_S, idle)
-    response = response_from_params(px4, values)
-    if response is None:
-        missing = [n for n in names if n not in values]
-        log.warning(
-            "agent %d: cannot read the vehicle's velocity loop (%s); assuming %s",
-            agent_id, ", ".join(missing) or "values out of range", DEFAULT_RESPONSE.source,
-        )  # fmt: skip
-        return DEFAULT_RESPONSE
-    log.info(
-        "agent %d: vehicle %s: accel %.2f m/s^2, jerk %.1f m/s^3, lean %.0f deg, speed %.1f m/s"
-        " -> MPC lag %.2f s", agent_id, response.source, response.accel_limit_mps2,
-        response.jerk_max_mps3, math.degrees(response.lean_max_rad), response.speed_max_mps,
-        response.lag_s,
-    )  # fmt: skip
-    return response

@@ -51,7 +51,8 @@ import numpy as np
 
 from agent import frames
 from agent.bus import Bus, BusSettings, DiagSubscription, wire
-from agent.loop import DEFAULT_DIAG_HZ, VEHICLE_REPEAT_STATES, ticks_per_diag
+from agent.config import DEFAULT_DIAG_HZ, ticks_per_diag
+from agent.loop import VEHICLE_REPEAT_STATES
 from gcs.launch import free_port
 from gcs.router import open_router
 from tests.support.hostile import schema3_diag, schema3_state

@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 
 from agent import frames
+from agent.autopilot import OverrideWatch
 from agent.bus import wire
 from agent.cli import CliError, build_parser, config_from_args, main
+from agent.config import tick_phase_ms
 from agent.decision import Guidance
 from agent.guidance.params import GuidanceParams
 from agent.guidance.setpoint import SetpointShaper, altitude_hold_climb_rate, state_after_delay
-from agent.loop import OverrideWatch, tick_phase_ms
 from agent.mavlink.codec import dialect
 from agent.mavlink.link import Heartbeat
 from agent.mavlink.messages import (

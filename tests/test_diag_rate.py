@@ -17,8 +17,9 @@ import pytest
 from agent import frames
 from agent.bus import wire
 from agent.cli import CliError, build_parser, config_from_args
+from agent.config import DEFAULT_DIAG_HZ, AgentConfig, ticks_per_diag
 from agent.guidance.qp import SolveStatus
-from agent.loop import DEFAULT_DIAG_HZ, Agent, AgentConfig, ticks_per_diag
+from agent.loop import Agent
 from agent.mavlink.messages import OwnState
 from agent.scenario import load_scenario
 from gcs.live import AgentProcesses, DiagLog, LiveRun, MavlinkWatch
