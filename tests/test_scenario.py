@@ -177,6 +177,8 @@ BAD: list[tuple[str, tuple[str, str] | str, str]] = [
     ("backward share above 1", "[params]\nswarm_backward_share = 1.5\n", "swarm_backward_share"),
     ("negative backward share", "[params]\nswarm_backward_share = -0.1\n",
      "swarm_backward_share"),
+    ("negative full backward pull range", "[params]\nbackward_pull_full_within_m = -1.0\n",
+     "backward_pull_full_within_m"),
     ("swarm not a table", ("[swarm]\nn = 3\n" + TABLE_SWARM, "swarm = 3"), "swarm"),
     ("obstacles not an array", ("[[obstacles]]", "[obstacles]"), "obstacles"),
     ("negative radius", ("radius = 50.0", "radius = -5.0"), "radius"),

@@ -13,6 +13,7 @@ from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from agent.guidance.geometry import wrap_angle
+from agent.guidance.mpc import TrackingMpc
 from agent.guidance.params import GuidanceParams
 from agent.guidance.sga import (
     GuidanceDemand,
@@ -21,6 +22,7 @@ from agent.guidance.sga import (
     neighbour_field,
     reference_trajectory,
 )
+from agent.guidance.tick import Mission, agent_tick
 from tests.support.strategies import FloatArray, angles, points, property_settings
 
 PROPERTY = property_settings(max_examples=200)
@@ -394,6 +396,28 @@ def test_a_neighbour_too_close_ahead_turns_the_vehicle_aside_not_round() -> None
     assert abs(float(wrap_angle(paper.heading))) > math.pi / 2
     assert -math.pi / 2 < float(wrap_angle(cut.heading)) < 0.0  # away from it, to the right
     assert cut.speed < PARAMS.cruise_speed_mps
+
+
+def demanded_heading_with_a_neighbour_close_ahead(
+    target: FloatArray, params: GuidanceParams
+) -> float:
+    """One tick of a vehicle flying east at the cruise speed, a neighbour 10 m ahead."""
+    positions = np.vstack([ORIGIN, polar(10.0, math.radians(20.0))])
+    cruise = np.full(2, params.cruise_speed_mps)
+    mission = Mission(target, np.zeros((0, 3)))
+    result = agent_tick(0, positions, cruise, np.zeros(2), mission, TrackingMpc(params))
+    return float(wrap_angle(result.demand.heading))
+
+
+def test_near_the_target_the_whole_backward_pull_is_kept() -> None:
+    """At arrival a loop costs nothing and the push from a neighbour too close ahead holds the
+    mesh open against the target's pull: within backward_pull_full_within_m of the mission's
+    target the cut is lifted, beyond it (or with the range 0) it holds."""
+    near, far = np.array([60.0, 0.0]), FAR_EAST
+    assert abs(demanded_heading_with_a_neighbour_close_ahead(far, NO_BACKWARD)) < math.pi / 2
+    assert abs(demanded_heading_with_a_neighbour_close_ahead(near, NO_BACKWARD)) > math.pi / 2
+    everywhere = dataclasses.replace(NO_BACKWARD, backward_pull_full_within_m=0.0)
+    assert abs(demanded_heading_with_a_neighbour_close_ahead(near, everywhere)) < math.pi / 2
 
 
 @PROPERTY

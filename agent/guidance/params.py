@@ -93,6 +93,12 @@ class GuidanceParams:
     behind). A vehicle that cannot stop (V >= V_min) and is pulled back flies a loop at its
     turn-rate limit; a lagging one falls 50-100 m behind the mesh doing so, and the mesh waits
     (`agent.vehicle.tuned_for` takes 0 for it)."""
+    backward_pull_full_within_m: float = 80.0
+    """Within this distance of the mission's target the swarm term keeps its whole backward
+    pull, whatever swarm_backward_share says. There a loop costs nothing (the mission ends), and
+    the push from a neighbour too close ahead is what holds the arriving mesh open against the
+    target term, which draws every vehicle to one point; without it lagging meshes closed to
+    35.8 m at arrival. 0: the share applies everywhere."""
     heading_inertia: float = 1.0
     """c: eq. 8 takes the direction of Gamma_i + c h_i, h_i the own heading's unit vector. In a
     formed mesh the swarm and target terms of Gamma_i nearly cancel and the direction of the
@@ -186,6 +192,7 @@ class GuidanceParams:
             "slack_quadratic_weight",
             "ahead_blend_deg",
             "swarm_backward_share",
+            "backward_pull_full_within_m",
             "heading_inertia",
             "velocity_lag_s",
             "actuation_delay_s",
