@@ -93,12 +93,13 @@ class GuidanceParams:
     behind). A vehicle that cannot stop (V >= V_min) and is pulled back flies a loop at its
     turn-rate limit; a lagging one falls 50-100 m behind the mesh doing so, and the mesh waits
     (`agent.vehicle.tuned_for` takes 0 for it)."""
-    backward_pull_full_within_m: float = 80.0
-    """Within this distance of the mission's target the swarm term keeps its whole backward
-    pull, whatever swarm_backward_share says. There a loop costs nothing (the mission ends), and
-    the push from a neighbour too close ahead is what holds the arriving mesh open against the
-    target term, which draws every vehicle to one point; without it lagging meshes closed to
-    35.8 m at arrival. 0: the share applies everywhere."""
+    backward_pull_full_within_m: float = 120.0
+    """Within this distance of the mission's target (3 d_bar: about the span of an arriving mesh
+    of ten) the swarm term keeps its whole backward pull, whatever swarm_backward_share says.
+    There a loop costs little (the mission ends), and the push from a neighbour too close ahead
+    is what holds the arriving mesh open against the target term, which draws every vehicle to
+    one point (cut there too, lagging meshes closed to 35.8 m; kept only within 80 m, a
+    straggler looping 110-140 m out arrived 40 m behind). 0: the share applies everywhere."""
     heading_inertia: float = 1.0
     """c: eq. 8 takes the direction of Gamma_i + c h_i, h_i the own heading's unit vector. In a
     formed mesh the swarm and target terms of Gamma_i nearly cancel and the direction of the
