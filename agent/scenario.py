@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-import tomllib
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -29,14 +28,10 @@ from numpy.typing import NDArray
 
 from agent.faults import Fault, build_faults, check_fault_ids
 from agent.guidance.geometry import wrap_angle
-from agent.guidance.params import (
-    MAX_ACTUATION_DELAY_S,
-    ConfigError,
-    GuidanceParams,
-    build_dataclass,
-    coerce_value,
-)
+from agent.guidance.params import MAX_ACTUATION_DELAY_S, ConfigError, GuidanceParams, coerce_value
 from agent.guidance.route import check_flyable
+from agent.scenario_live import AgentOptions, GeoOptions
+from agent.scenario_toml import build_table, check_key, read_toml, refuse_unknown, sub_table
 from agent.vehicle import HEADING, SPEED, STATE_WIDTH, VehicleLimits, X, Y
 
 FloatArray = NDArray[np.float64]
@@ -83,11 +78,6 @@ def trap_scenarios() -> list[Path]:
     return sorted(trap_dir().glob("*.toml"))
 
 
-def _check(condition: bool, key: str, message: str) -> None:
-    if not condition:
-        raise ConfigError(f"key '{key}' {message}")
-
-
 @dataclass(frozen=True)
 class Obstacle:
     """A circular obstacle (a `[[obstacles]]` table)."""
@@ -101,9 +91,9 @@ class Obstacle:
     zone); None: known from the start, with the mission."""
 
     def __post_init__(self) -> None:
-        _check(self.radius > 0.0, "radius", f"must be positive, got {self.radius!r}")
+        check_key(self.radius > 0.0, "radius", f"must be positive, got {self.radius!r}")
         if self.appears_at_s is not None:
-            _check(self.appears_at_s >= 0.0, "appears_at_s", "must not be negative")
+            check_key(self.appears_at_s >= 0.0, "appears_at_s", "must not be negative")
 
 
 @dataclass(frozen=True)
@@ -130,30 +120,30 @@ class SwarmSpec:
     """Initial speed of every aircraft; None: the cruise speed of `[params]`."""
 
     def __post_init__(self) -> None:
-        _check(self.n >= 1, "n", f"must be at least 1, got {self.n}")
-        _check(self.min_separation_m > 0.0, "min_separation_m", "must be positive")
+        check_key(self.n >= 1, "n", f"must be at least 1, got {self.n}")
+        check_key(self.min_separation_m > 0.0, "min_separation_m", "must be positive")
         if self.positions is None:
-            _check(self.start is not None, "start", "is required unless 'positions' is given")
-            _check(
+            check_key(self.start is not None, "start", "is required unless 'positions' is given")
+            check_key(
                 self.start_radius_m is not None,
                 "start_radius_m",
                 "is required with 'start'",
             )
             assert self.start_radius_m is not None  # for mypy: checked just above
-            _check(self.start_radius_m > 0.0, "start_radius_m", "must be positive")
+            check_key(self.start_radius_m > 0.0, "start_radius_m", "must be positive")
         else:
-            _check(
+            check_key(
                 self.start is None and self.start_radius_m is None,
                 "positions",
                 "excludes 'start' and 'start_radius_m'",
             )
-            _check(
+            check_key(
                 len(self.positions) == self.n,
                 "positions",
                 f"has {len(self.positions)} entries but n = {self.n}",
             )
         if self.speed_mps is not None:
-            _check(self.speed_mps >= 0.0, "speed_mps", "must not be negative")
+            check_key(self.speed_mps >= 0.0, "speed_mps", "must not be negative")
 
 
 VehicleModel = Literal["ideal", "sitl"]
@@ -182,10 +172,10 @@ class LinkOptions:
     """Cap on each of these links, each way, bits per second."""
 
     def __post_init__(self) -> None:
-        _check(len(self.ids) > 0, "ids", "must list at least one vehicle")
-        _check(all(i >= 1 for i in self.ids), "ids", "must be vehicle ids 1..n")
-        _check(len(set(self.ids)) == len(self.ids), "ids", "must not repeat a vehicle")
-        _check(
+        check_key(len(self.ids) > 0, "ids", "must list at least one vehicle")
+        check_key(all(i >= 1 for i in self.ids), "ids", "must be vehicle ids 1..n")
+        check_key(len(set(self.ids)) == len(self.ids), "ids", "must not repeat a vehicle")
+        check_key(
             any(v is not None for v in (self.loss_probability, self.latency_s, self.jitter_s,
                                         self.bandwidth_bps)),
             "ids", "has no loss_probability, latency_s, jitter_s or bandwidth_bps to set",
@@ -198,13 +188,13 @@ def _check_link_values(
     loss: float | None, latency: float | None, jitter: float | None, bandwidth: float | None
 ) -> None:
     if loss is not None:
-        _check(0.0 <= loss <= 1.0, "loss_probability", "must lie within [0, 1]")
+        check_key(0.0 <= loss <= 1.0, "loss_probability", "must lie within [0, 1]")
     if latency is not None:
-        _check(latency >= 0.0, "latency_s", "must not be negative")
+        check_key(latency >= 0.0, "latency_s", "must not be negative")
     if jitter is not None:
-        _check(jitter >= 0.0, "jitter_s", "must not be negative")
+        check_key(jitter >= 0.0, "jitter_s", "must not be negative")
     if bandwidth is not None:
-        _check(bandwidth > 0.0, "bandwidth_bps", "must be positive")
+        check_key(bandwidth > 0.0, "bandwidth_bps", "must be positive")
 
 
 @dataclass(frozen=True)
@@ -244,75 +234,17 @@ class SimOptions:
     """With vehicle = "sitl": delay from a state measured to its setpoint taking effect."""
 
     def __post_init__(self) -> None:
-        _check(self.comm_range_m > 0.0, "comm_range_m", "must be positive")
+        check_key(self.comm_range_m > 0.0, "comm_range_m", "must be positive")
         _check_link_values(self.loss_probability, self.latency_s, self.jitter_s,
                            self.bandwidth_bps)  # fmt: skip
         listed = [i for link in self.links for i in link.ids]
         twice = sorted({i for i in listed if listed.count(i) > 1})
-        _check(not twice, "links", f"list vehicle(s) {twice} more than once")
-        _check(
+        check_key(not twice, "links", f"list vehicle(s) {twice} more than once")
+        check_key(
             0.0 <= self.actuation_delay_s <= MAX_ACTUATION_DELAY_S,
             "actuation_delay_s",
             f"must lie within [0, {MAX_ACTUATION_DELAY_S:g}]",
         )
-
-
-@dataclass(frozen=True)
-class GeoOptions:
-    """Where the mission frame sits on Earth, for live runs (the `[geo]` table)."""
-
-    origin: tuple[float, float, float] = (40.8518, 14.2681, 0.0)
-    """Geodetic origin of the mission frame (latitude deg, longitude deg, altitude m)."""
-    altitude_m: float = 20.0
-    """Flight altitude of the mission above the origin."""
-
-    def __post_init__(self) -> None:
-        lat, lon, _ = self.origin
-        _check(-90.0 <= lat <= 90.0, "origin", f"latitude must lie within [-90, 90], got {lat}")
-        _check(
-            -180.0 <= lon <= 180.0, "origin", f"longitude must lie within [-180, 180], got {lon}"
-        )
-        _check(self.altitude_m > 0.0, "altitude_m", "must be positive")
-
-
-AGENT_WIRING_FLAGS = (
-    "--id", "--mavlink", "--swarm", "--target-system", "--mission", "--signing-key",
-    "--zenoh-mode", "--zenoh-connect", "--zenoh-listen", "--zenoh-config",
-)  # fmt: skip
-"""swarm-agent options the launcher sets itself (its wiring of each agent to its vehicle, its
-vehicle's signing key, the bus and the mission): refused in extra agent arguments."""
-
-
-def refused_agent_arg(arg: str) -> str | None:
-    """Why `arg` may not be an extra swarm-agent argument (a wiring flag or an abbreviation of
-    one, as argparse would take it; help, which exits the agent), or None if it may."""
-    if not arg.strip():
-        return "an argument must not be empty"
-    if arg == "-h" or (len(arg) > 2 and "--help".startswith(arg)):
-        return "help would exit the agent"
-    if arg == "--":
-        return "the agent takes no positional arguments"
-    name = arg.partition("=")[0]
-    if name.startswith("--") and len(name) > 2:
-        for flag in AGENT_WIRING_FLAGS:
-            if flag.startswith(name):
-                return f"the launcher sets {flag} itself"
-    return None
-
-
-@dataclass(frozen=True)
-class AgentOptions:
-    """What every agent of a live run is started with (the `[agent]` table)."""
-
-    args: tuple[str, ...] = ()
-    """Extra swarm-agent arguments for every agent, after the launcher's own, e.g.
-    ["--abort-action", "land", "--stream-rate", "10"]; the launcher's wiring flags
-    (AGENT_WIRING_FLAGS) are refused."""
-
-    def __post_init__(self) -> None:
-        for i, arg in enumerate(self.args):
-            why = refused_agent_arg(arg)
-            _check(why is None, "args", f"[{i}] = {arg!r} is refused: {why}")
 
 
 @dataclass(frozen=True)
@@ -345,18 +277,18 @@ class Scenario:
     """Faults injected in every run of it (`[[faults]]`, `agent.faults`), by start time."""
 
     def __post_init__(self) -> None:
-        _check(bool(self.name), "name", "must not be empty")
-        _check(self.duration_s > 0.0, "duration_s", "must be positive")
-        _check(self.arrival_radius_m > 0.0, "arrival_radius_m", "must be positive")
+        check_key(bool(self.name), "name", "must not be empty")
+        check_key(self.duration_s > 0.0, "duration_s", "must be positive")
+        check_key(self.arrival_radius_m > 0.0, "arrival_radius_m", "must be positive")
         body = self.params.aircraft_radius_m
         for i, obstacle in enumerate(self.obstacles):
-            _check(
+            check_key(
                 math.dist(self.target, obstacle.center) >= obstacle.radius + body,
                 "target",
                 f"lies inside obstacles[{i}] (grown by the aircraft radius)",
             )
         swarm = self.swarm
-        _check(
+        check_key(
             swarm.min_separation_m >= 2.0 * body,
             "min_separation_m",
             f"must be at least twice the aircraft radius ({2.0 * body} m)",
@@ -368,14 +300,14 @@ class Scenario:
         self._check_flyable()
         for i, link in enumerate(self.sim.links):
             beyond = [k for k in link.ids if k > swarm.n]
-            _check(
+            check_key(
                 not beyond,
                 "ids",
                 f"of sim links[{i}] name vehicle(s) {beyond} beyond n = {swarm.n}",
             )
         check_fault_ids(self.faults, swarm.n, "scenario")
         speed = self.initial_speed_mps
-        _check(
+        check_key(
             self.vehicle.speed_min_mps <= speed <= self.vehicle.speed_max_mps,
             "speed_mps" if swarm.speed_mps is not None else "cruise_speed_mps",
             f"= {speed} m/s lies outside the vehicle's speed limits "
@@ -387,14 +319,14 @@ class Scenario:
         start, radius = self.swarm.start, self.swarm.start_radius_m
         body = self.params.aircraft_radius_m
         for i, obstacle in enumerate(self.obstacles):
-            _check(
+            check_key(
                 math.dist(start, obstacle.center) >= radius + obstacle.radius + body,
                 "start",
                 f"and 'start_radius_m' = {radius} m make a disc that overlaps obstacles[{i}]",
             )
         half = 0.5 * self.swarm.min_separation_m
         coverage = self.swarm.n * half**2 / (radius + half) ** 2
-        _check(
+        check_key(
             self.swarm.n == 1 or coverage <= _MAX_START_COVERAGE,
             "start_radius_m",
             f"= {radius} m is too small for n = {self.swarm.n} aircraft "
@@ -405,14 +337,14 @@ class Scenario:
         body = self.params.aircraft_radius_m
         for k, point in enumerate(positions):
             for i, obstacle in enumerate(self.obstacles):
-                _check(
+                check_key(
                     math.dist(point, obstacle.center) >= obstacle.radius + body,
                     "positions",
                     f"[{k}] lies inside obstacles[{i}] (grown by the aircraft radius)",
                 )
         separation = self.swarm.min_separation_m
         for (a, p), (b, q) in itertools.combinations(enumerate(positions), 2):
-            _check(
+            check_key(
                 math.dist(p, q) >= separation,
                 "positions",
                 f"[{a}] and [{b}] are closer than min_separation_m = {separation} m",
@@ -462,12 +394,12 @@ def _default_tables(
     defaults_path: Path | None,
 ) -> tuple[Path, Mapping[str, Any], Mapping[str, Any]]:
     defaults_path = default_config_path() if defaults_path is None else Path(defaults_path)
-    defaults = _read_toml(defaults_path)
-    _refuse_unknown(defaults, {"params", "vehicle"}, str(defaults_path))
+    defaults = read_toml(defaults_path)
+    refuse_unknown(defaults, {"params", "vehicle"}, str(defaults_path))
     return (
         defaults_path,
-        _table(defaults, "params", str(defaults_path)),
-        _table(defaults, "vehicle", str(defaults_path)),
+        sub_table(defaults, "params", str(defaults_path)),
+        sub_table(defaults, "vehicle", str(defaults_path)),
     )
 
 
@@ -475,8 +407,8 @@ def load_defaults(defaults_path: Path | None = None) -> tuple[GuidanceParams, Ve
     """The configured defaults (default: the shipped configs/defaults.toml)."""
     where, base_params, base_vehicle = _default_tables(defaults_path)
     return (
-        _build(GuidanceParams, base_params, f"{where} [params]"),
-        _build(VehicleLimits, base_vehicle, f"{where} [vehicle]"),
+        build_table(GuidanceParams, base_params, f"{where} [params]"),
+        build_table(VehicleLimits, base_vehicle, f"{where} [vehicle]"),
     )
 
 
@@ -487,11 +419,11 @@ def load_scenario(path: Path, defaults_path: Path | None = None) -> Scenario:
     load_defaults(defaults_path)
     _, base_params, base_vehicle = _default_tables(defaults_path)
 
-    doc = _read_toml(path)
+    doc = read_toml(path)
     where = str(path)
     header = ("name", "duration_s", "target", "arrival_radius_m")
     sections = ("swarm", "obstacles", "params", "vehicle", "sim", "geo", "agent", "faults")
-    _refuse_unknown(doc, {*header, *sections}, where)
+    refuse_unknown(doc, {*header, *sections}, where)
     for key in (*header, "swarm"):
         if key not in doc:
             raise ConfigError(f"{where}: missing required key '{key}'")
@@ -503,18 +435,18 @@ def load_scenario(path: Path, defaults_path: Path | None = None) -> Scenario:
     if not isinstance(obstacles, list):
         raise ConfigError(f"{where}: 'obstacles' must be an array of tables ([[obstacles]])")
     values["obstacles"] = tuple(
-        _build(Obstacle, table, f"{where} obstacles[{i}]") for i, table in enumerate(obstacles)
+        build_table(Obstacle, table, f"{where} obstacles[{i}]") for i, table in enumerate(obstacles)
     )
-    values["swarm"] = _build(SwarmSpec, _table(doc, "swarm", where), f"{where} [swarm]")
-    values["params"] = _build(
-        GuidanceParams, {**base_params, **_table(doc, "params", where)}, f"{where} [params]"
+    values["swarm"] = build_table(SwarmSpec, sub_table(doc, "swarm", where), f"{where} [swarm]")
+    values["params"] = build_table(
+        GuidanceParams, {**base_params, **sub_table(doc, "params", where)}, f"{where} [params]"
     )
-    values["vehicle"] = _build(
-        VehicleLimits, {**base_vehicle, **_table(doc, "vehicle", where)}, f"{where} [vehicle]"
+    values["vehicle"] = build_table(
+        VehicleLimits, {**base_vehicle, **sub_table(doc, "vehicle", where)}, f"{where} [vehicle]"
     )
-    values["sim"] = _sim_options(_table(doc, "sim", where), f"{where} [sim]")
-    values["geo"] = _build(GeoOptions, _table(doc, "geo", where), f"{where} [geo]")
-    values["agent"] = _build(AgentOptions, _table(doc, "agent", where), f"{where} [agent]")
+    values["sim"] = _sim_options(sub_table(doc, "sim", where), f"{where} [sim]")
+    values["geo"] = build_table(GeoOptions, sub_table(doc, "geo", where), f"{where} [geo]")
+    values["agent"] = build_table(AgentOptions, sub_table(doc, "agent", where), f"{where} [agent]")
     values["faults"] = build_faults(doc.get("faults", []), where)
     try:
         return Scenario(**values)
@@ -538,8 +470,8 @@ def _sim_options(table: Mapping[str, Any], where: str) -> SimOptions:
         link = dict(link)
         if link.get("bandwidth_bps") == math.inf:
             del link["bandwidth_bps"]
-        built.append(_build(LinkOptions, link, f"{where} links[{i}]"))
-    options = _build(SimOptions, sim, where)
+        built.append(build_table(LinkOptions, link, f"{where} links[{i}]"))
+    options = build_table(SimOptions, sim, where)
     try:
         return dataclasses.replace(options, links=tuple(built))
     except ConfigError as err:
@@ -612,47 +544,3 @@ def _sample_disc(scenario: Scenario, rng: np.random.Generator) -> FloatArray:
         f"{swarm.min_separation_m} m apart in the start disc in {_RESTARTS} attempts; "
         f"raise [swarm] 'start_radius_m' or lower 'min_separation_m'"
     )
-
-
-T = typing.TypeVar("T")
-
-
-def _build(cls: type[T], table: Mapping[str, Any], where: str) -> T:
-    """build_dataclass plus a clear refusal of missing required keys (it would raise TypeError)."""
-    if isinstance(table, Mapping):
-        assert dataclasses.is_dataclass(cls)
-        for spec in dataclasses.fields(cls):
-            required = (
-                spec.default is dataclasses.MISSING and spec.default_factory is dataclasses.MISSING
-            )
-            if required and spec.name not in table:
-                raise ConfigError(f"{where}: missing required key '{spec.name}'")
-    try:
-        return build_dataclass(cls, table, where)
-    except ConfigError:
-        raise
-    except ValueError as err:  # VehicleLimits raises plain ValueError
-        raise ConfigError(f"{where}: {err}") from None
-
-
-def _read_toml(path: Path) -> dict[str, Any]:
-    try:
-        with path.open("rb") as file:
-            return tomllib.load(file)
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read: {err.strerror or err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML: {err}") from None
-
-
-def _refuse_unknown(doc: Mapping[str, Any], allowed: set[str], where: str) -> None:
-    unknown = sorted(set(doc) - allowed)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(repr(k) for k in unknown)}")
-
-
-def _table(doc: Mapping[str, Any], key: str, where: str) -> Mapping[str, Any]:
-    table = doc.get(key, {})
-    if not isinstance(table, Mapping):
-        raise ConfigError(f"{where}: '{key}' must be a table ([{key}])")
-    return table

@@ -32,13 +32,8 @@ from tqdm import tqdm
 from agent.bus import BusConfigError, add_bus_flags, settings_from_args, wire
 from agent.faults import MAX_FAULTS, load_faults
 from agent.guidance.params import ConfigError, GuidanceParams, build_dataclass
-from agent.scenario import (
-    AgentOptions,
-    Scenario,
-    load_defaults,
-    load_scenario,
-    refused_agent_arg,
-)
+from agent.scenario import Scenario, load_defaults, load_scenario
+from agent.scenario_live import AgentOptions, refused_agent_arg
 from gcs.summary import RunSummary, aggregate
 
 if TYPE_CHECKING:

@@ -9,21 +9,17 @@ import numpy as np
 import pytest
 from matplotlib.colors import same_color
 
-from gcs.figures import (
+from gcs.figures import main, plot_controls, plot_distances, smoothness_text, write_figures
+from gcs.figures_series import (
     avoiding_series,
     distance_rows,
     distance_series,
     held_series,
-    main,
-    plot_controls,
-    plot_distances,
-    smoothness_text,
     snapshot_indices,
     split_by_mask,
     subswarm_change_indices,
     true_intervals,
     visibility_series,
-    write_figures,
 )
 from gcs.record import RunRecorder, load_run
 from gcs.trace import MissionGeometry, SwarmFrame

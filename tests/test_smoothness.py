@@ -20,7 +20,8 @@ import agent.vehicle
 from agent.bus import wire
 from agent.scenario import Scenario, load_scenario, on_sitl_vehicle, scenario_dir
 from gcs.cli import main
-from gcs.figures import avoiding_series, plot_controls
+from gcs.figures import plot_controls
+from gcs.figures_series import avoiding_series
 from gcs.live import AgentProcesses, DiagLog, LiveRun, MavlinkWatch
 from gcs.live.run import _summary
 from gcs.metrics import CommandLimits, RunMetrics, Smoothness

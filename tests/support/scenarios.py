@@ -7,7 +7,8 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from agent import frames
-from agent.scenario import GeoOptions, scenario_dir
+from agent.scenario import scenario_dir
+from agent.scenario_live import GeoOptions
 
 __all__ = ["ORIGIN", "S1_N3", "s1_n3_of", "scenario_toml"]
 
