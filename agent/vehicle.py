@@ -138,8 +138,8 @@ LAGGING_BACKWARD_SHARE = 0.0
 (`GuidanceParams.swarm_backward_share`). Pulled back by a neighbour too close ahead or by ones
 far behind, a vehicle that cannot stop flies a loop; lagging, it comes out 50-100 m behind the
 mesh, and the mesh waits for it or goes back for it (SITL-vehicle campaign, 50 runs: 1, the
-paper's field, 4 runs over 1.25 times the ideal vehicle's time; 0.5, 2; 0, none); see the
-README."""
+paper's field, 4 runs over 1.25 times the ideal vehicle's time; 0.5, 2; 0, none); near the
+target it keeps the whole pull (`GuidanceParams.backward_pull_full_within_m`); see the README."""
 
 
 def threat_distance_m(params: GuidanceParams, response: VelocityResponse) -> float:
@@ -160,7 +160,8 @@ def tuned_for(params: GuidanceParams, response: VelocityResponse) -> GuidancePar
     higher speed than the vehicle flies; the field's gains are scaled to the lag
     (`field_gain_scale`); its heading inertia is cut (`LAGGING_INERTIA_SHARE`) and held to its
     last demand, not to its lagging heading (`GuidanceParams.heading_inertia_reference`); its
-    neighbours turn it sideways but not back (`LAGGING_BACKWARD_SHARE`); bodies
+    neighbours turn it sideways but not back (`LAGGING_BACKWARD_SHARE`; near the target they
+    do, `GuidanceParams.backward_pull_full_within_m`); bodies
     become threats from where it can still stop (`threat_distance_m`). The mission's own bounds
     stay where they are tighter; the cruise speed is kept (a vehicle slower than the mission's
     cruise is the mission's problem, not something to hide here)."""
