@@ -95,12 +95,10 @@ def guidance_demand(
     target: FloatArray,
     params: GuidanceParams,
     inertia_heading: float | None = None,
-    backward_share: float | None = None,
 ) -> GuidanceDemand:
     """Eqs. 5-9 for one vehicle given its visible neighbours' positions (K, 2), K may be 0.
     `inertia_heading`: the h_i of the heading inertia (params.heading_inertia_reference);
-    None: the own heading. `backward_share`: the swarm term's backward pull kept, as the tick
-    decides it (near the target, all); None: params.swarm_backward_share."""
+    None: the own heading."""
     neighbour_positions = np.asarray(neighbour_positions, dtype=np.float64).reshape(-1, 2)
     gamma = neighbour_field(own_position, neighbour_positions, params)
     ahead = ahead_weight(
@@ -108,8 +106,7 @@ def guidance_demand(
     )
     count = neighbour_positions.shape[0]
     swarm_term = (ahead @ gamma / count) if count else np.zeros(2)
-    share = params.swarm_backward_share if backward_share is None else backward_share
-    swarm_term = _backward_pull_cut(swarm_term, own_heading, share)
+    swarm_term = _backward_pull_cut(swarm_term, own_heading, params.swarm_backward_share)
     target_term = params.k_target * unit(target - own_position, np.zeros(2))
     direction = swarm_term + target_term  # Gamma_i, eq. 7
     # Eq. 8 on Gamma_i + c h_i: continuous where Gamma_i nearly cancels (params.heading_inertia).

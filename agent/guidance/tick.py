@@ -108,15 +108,12 @@ def agent_tick(
         # On a detour the target term must be able to turn the vehicle round (out of a U, back
         # along a wall): the heading inertia, which holds a formed mesh's cruise, is off.
         goal, field_params = waypoint, dataclasses.replace(params, heading_inertia=0.0)
-    backward_share = field_params.swarm_backward_share
-    if backward_share < 1.0 and (
+    if field_params.swarm_backward_share < 1.0 and (
         np.hypot(*(own_position - mission.target)) < params.backward_pull_full_within_m
     ):
-        backward_share = 1.0  # the arriving mesh (GuidanceParams.backward_pull_full_within_m)
+        field_params = dataclasses.replace(field_params, swarm_backward_share=1.0)
     held = previous_demand if params.heading_inertia_reference == "demand" else None
-    demand = guidance_demand(
-        own_position, heading, ahead[neighbours], goal, field_params, held, backward_share
-    )
+    demand = guidance_demand(own_position, heading, ahead[neighbours], goal, field_params, held)
     reference = reference_trajectory(own_position, demand, params)
 
     others = np.arange(positions.shape[0]) != own_row
